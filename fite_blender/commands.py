@@ -1,0 +1,18 @@
+"""``fite`` command groups that need Blender (registered through the ``fite.commands``
+entry point). Importing this module must not import ``bpy``: each group imports it lazily."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+
+COMMAND_MODULES: tuple[str, ...] = ("synth_cli", "extension_cli", "demo_cli")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    for name in COMMAND_MODULES:
+        modname = f"fite_blender.{name}"
+        if importlib.util.find_spec(modname) is None:
+            continue
+        importlib.import_module(modname).register(sub)

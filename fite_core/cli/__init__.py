@@ -1,0 +1,57 @@
+"""The ``fite`` command line.
+
+Each command group is a module of this package with ``register(subparsers)``; groups that
+need Blender come from other distributions through the ``fite.commands`` entry-point group,
+so ``fite_core`` never imports ``bpy``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+from importlib.metadata import entry_points
+
+from fite_core.errors import FiteError
+
+# Command groups, in the order ``fite --help`` lists them.
+COMMAND_MODULES: tuple[str, ...] = (
+    "body", "motion", "skinning", "data", "template", "avatar", "animate", "evaluate",
+    "bench", "demo",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fite",
+        description="FITE: implicit templates for point-based clothed human avatars.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMAND_MODULES:
+        modname = f"fite_core.cli.{name}"
+        if importlib.util.find_spec(modname) is None:
+            continue
+        importlib.import_module(modname).register(sub)
+    for ep in entry_points(group="fite.commands"):
+        ep.load()(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc = args.func(args)
+    except FiteError as exc:
+        print(f"fite: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("fite: interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

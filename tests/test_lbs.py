@@ -1,0 +1,97 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from fite_core.body import SMPL_PARENTS, BodyModel
+from fite_core.errors import FiteError
+from fite_core.lbs import (
+    axis_angle_to_matrix,
+    canonical_pose,
+    joint_transforms,
+    matrix_to_axis_angle,
+    pose_body,
+    relative_transforms,
+    skin_points,
+)
+
+
+def toy_body(n: int = 200, seed: int = 0) -> BodyModel:
+    rng = np.random.default_rng(seed)
+    joints = rng.normal(size=(24, 3)).astype(np.float32) * 0.3
+    verts = rng.normal(size=(n, 3)).astype(np.float32) * 0.5
+    w = rng.random((n, 24)).astype(np.float32) ** 4
+    w /= w.sum(1, keepdims=True)
+    faces = np.stack([np.arange(n - 2), np.arange(1, n - 1), np.arange(2, n)], 1)
+    return BodyModel(verts, faces, w, joints, np.array(SMPL_PARENTS))
+
+
+def test_rodrigues_roundtrip_and_orthonormal():
+    aa = torch.randn(100, 3, dtype=torch.float64)
+    r = axis_angle_to_matrix(aa)
+    eye = torch.eye(3, dtype=torch.float64).expand_as(r)
+    assert torch.allclose(r @ r.transpose(-1, -2), eye, atol=1e-12)
+    back = axis_angle_to_matrix(matrix_to_axis_angle(r))
+    assert torch.allclose(back, r, atol=1e-8)
+    assert torch.allclose(axis_angle_to_matrix(torch.zeros(3)), torch.eye(3))
+
+
+def test_rotation_about_z_is_counterclockwise():
+    r = axis_angle_to_matrix(torch.tensor([0.0, 0.0, math.pi / 2]))
+    assert torch.allclose(r @ torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 1.0, 0.0]),
+                          atol=1e-6)
+
+
+def test_zero_pose_is_identity_and_inverse_roundtrip():
+    body = toy_body()
+    out = pose_body(body, torch.zeros(72), torch.zeros(3))
+    assert torch.allclose(out.vertices[0], torch.as_tensor(body.vertices), atol=1e-6)
+    pose = torch.randn(3, 72) * 0.4
+    transl = torch.randn(3, 3)
+    posed = pose_body(body, pose, transl).vertices
+    t, _ = joint_transforms(pose, torch.as_tensor(body.joints), body.parents)
+    back = skin_points(posed, torch.as_tensor(body.weights), t, transl, inverse=True)
+    assert torch.allclose(back, torch.as_tensor(body.vertices)[None].expand(3, -1, -1), atol=1e-4)
+
+
+def test_rigid_single_joint_moves_child_about_parent():
+    body = toy_body()
+    pose = torch.zeros(72)
+    pose[18 * 3 + 2] = 1.0  # L_elbow about z
+    t, pj = joint_transforms(pose, torch.as_tensor(body.joints), body.parents)
+    j = torch.as_tensor(body.joints)
+    # elbow itself does not move, its child (wrist) rotates about it
+    assert torch.allclose(pj[0, 18], j[18], atol=1e-6)
+    r = axis_angle_to_matrix(pose[54:57])
+    assert torch.allclose(pj[0, 20], j[18] + r @ (j[20] - j[18]), atol=1e-6)
+
+
+def test_canonical_pose_and_relative_transforms():
+    c = canonical_pose()
+    assert c[5] == pytest.approx(math.radians(15)) and c[8] == pytest.approx(-math.radians(15))
+    assert int((c != 0).sum()) == 2
+    body = toy_body()
+    pose = torch.randn(2, 72) * 0.3
+    rel = relative_transforms(pose, c, torch.as_tensor(body.joints), body.parents)
+    w = torch.as_tensor(body.weights)
+    t_c, _ = joint_transforms(c, torch.as_tensor(body.joints), body.parents)
+    canon_pts = skin_points(torch.as_tensor(body.vertices), w, t_c)[0]
+    # rigid case: one-hot weights make relative posing exact
+    onehot = torch.nn.functional.one_hot(w.argmax(1), 24).float()
+    t_p, _ = joint_transforms(pose, torch.as_tensor(body.joints), body.parents)
+    a = skin_points(torch.as_tensor(body.vertices), onehot, t_p)
+    canon_rigid = skin_points(torch.as_tensor(body.vertices), onehot, t_c)[0]
+    b = skin_points(canon_rigid, onehot, rel)
+    assert torch.allclose(a, b, atol=1e-5)
+    assert canon_pts.shape == (body.num_vertices, 3)
+
+
+def test_bad_pose_shape_and_nan():
+    body = toy_body()
+    with pytest.raises(FiteError, match="pose"):
+        pose_body(body, torch.zeros(2, 69))
+    bad = torch.zeros(72)
+    bad[3] = float("nan")
+    with pytest.raises(FiteError, match="non-finite"):
+        pose_body(body, bad)
