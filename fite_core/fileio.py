@@ -58,6 +58,9 @@ def load_npz(path: str | Path) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.exists():
         raise FiteError("file not found", path=path)
+    if not zipfile.is_zipfile(path):
+        raise FiteError("not a readable .npz archive", path=path,
+                        expected="a numpy .npz (zip) file", found="no zip archive in the file")
     try:
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}

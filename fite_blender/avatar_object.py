@@ -1,0 +1,368 @@
+"""The live "FITE Avatar" object: geometry that follows an armature's pose every frame.
+
+An avatar object is a mesh whose vertices are the avatar's output for the armature's pose
+at the current frame, rewritten by a ``frame_change_post`` handler:
+
+* ``POINTS``: one vertex per point, a ``fite_normal`` point attribute (FLOAT_VECTOR) and a
+  Geometry Nodes "Mesh to Points" modifier, so the points render (Cycles and EEVEE) as
+  small spheres coloured by their normals;
+* ``MESH``: the template-topology mesh (``avatar.pose_mesh`` / ``avatar.mesh_faces``).
+
+Coordinates stay in body space (Y-up): the object is parented to the armature with an
+identity local transform, so it inherits exactly the armature's Y-up -> Z-up rotation.
+Results are cached per frame (with the pose they were computed for, so an edited pose is
+recomputed) in a byte-bounded LRU: scrubbing back is a copy, not an inference.
+
+The Python avatar objects live in :class:`fite_blender.preferences.Runtime` (``live``),
+keyed by the object's ``fite_uid`` custom property; after a file load the avatar is reloaded
+from the object's ``fite_run_dir`` the first time the handler meets it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import uuid
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any, Protocol
+
+import bpy
+import numpy as np
+from bpy.app.handlers import persistent
+
+from .preferences import runtime
+
+UID_PROP = "fite_uid"
+RUN_PROP = "fite_run_dir"
+MODE_PROP = "fite_mode"
+ARMATURE_PROP = "fite_armature"
+POINTS_PROP = "fite_points"
+NORMAL_ATTR = "fite_normal"
+NODE_GROUP = "FITE Mesh to Points"
+MATERIAL = "FITE Points"
+DEFAULT_RADIUS = 0.004
+DEFAULT_CACHE_MB = 1024.0
+
+
+class AvatarLike(Protocol):
+    """What the live object needs of an avatar (``fite_core.avatar.Avatar`` has it)."""
+
+    mesh_faces: np.ndarray
+
+    def pose(self, poses: np.ndarray, transl: np.ndarray, points: int | None = None
+             ) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def pose_mesh(self, poses: np.ndarray, transl: np.ndarray) -> np.ndarray: ...
+
+
+@dataclasses.dataclass
+class LiveAvatar:
+    """A loaded avatar bound to one Blender object, with its per-frame cache.
+
+    ``cache[frame] = (pose [72], transl [3], points [N,3], normals [N,3] | None)``.
+    """
+
+    avatar: Any
+    run_dir: str
+    mode: str
+    num_points: int | None
+    cache: OrderedDict = dataclasses.field(default_factory=OrderedDict)
+    cache_bytes: int = 0
+    max_cache_bytes: int = int(DEFAULT_CACHE_MB * 2**20)
+    hits: int = 0
+    misses: int = 0
+    last_eval_s: float = 0.0
+    last_handler_s: float = 0.0
+
+    def evaluate(self, pose: np.ndarray, transl: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Avatar output for one pose: ``(points [N,3], normals [N,3] | None)`` float32."""
+        t0 = time.perf_counter()
+        poses = np.asarray(pose, np.float32).reshape(1, 72)
+        trans = np.asarray(transl, np.float32).reshape(1, 3)
+        if self.mode == "MESH":
+            pts, nrm = np.asarray(self.avatar.pose_mesh(poses, trans))[0], None
+        else:
+            p, n = self.avatar.pose(poses, trans, points=self.num_points)
+            pts, nrm = np.asarray(p)[0], np.asarray(n)[0]
+        self.last_eval_s = time.perf_counter() - t0
+        return (np.ascontiguousarray(pts, np.float32),
+                None if nrm is None else np.ascontiguousarray(nrm, np.float32))
+
+    def lookup(self, frame: int, pose: np.ndarray, transl: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Cached :meth:`evaluate` for ``frame`` (recomputed when the pose changed)."""
+        hit = self.cache.get(frame)
+        if hit is not None and np.array_equal(hit[0], pose) and np.array_equal(hit[1], transl):
+            self.cache.move_to_end(frame)
+            self.hits += 1
+            return hit[2], hit[3]
+        self.misses += 1
+        pts, nrm = self.evaluate(pose, transl)
+        self.store(frame, pose, transl, pts, nrm)
+        return pts, nrm
+
+    def store(self, frame: int, pose: np.ndarray, transl: np.ndarray, pts: np.ndarray,
+              nrm: np.ndarray | None) -> None:
+        old = self.cache.pop(frame, None)
+        if old is not None:
+            self.cache_bytes -= _entry_bytes(old)
+        entry = (np.array(pose, np.float32), np.array(transl, np.float32), pts, nrm)
+        self.cache[frame] = entry
+        self.cache_bytes += _entry_bytes(entry)
+        while self.cache_bytes > self.max_cache_bytes and len(self.cache) > 1:
+            _, dropped = self.cache.popitem(last=False)
+            self.cache_bytes -= _entry_bytes(dropped)
+
+    def clear(self) -> None:
+        self.cache.clear()
+        self.cache_bytes = 0
+
+
+def _entry_bytes(entry: tuple) -> int:
+    return sum(a.nbytes for a in entry if a is not None)
+
+
+# ------------------------------------------------------------------ loading
+
+
+def load_avatar(run_dir: str | Path) -> Any:
+    """``fite_core.avatar.Avatar.load(run_dir)`` (imported here: torch is optional)."""
+    from fite_core.avatar import Avatar
+
+    return Avatar.load(run_dir)
+
+
+def is_avatar_object(obj: Any) -> bool:
+    return obj is not None and obj.type == "MESH" and UID_PROP in obj
+
+
+def live_avatar(obj: Any) -> LiveAvatar | None:
+    """The :class:`LiveAvatar` of an avatar object, reloading it from its run folder after a
+    file load (None when that is impossible, e.g. a dependency is missing)."""
+    if not is_avatar_object(obj):
+        return None
+    rt = runtime()
+    uid = str(obj[UID_PROP])
+    live = rt.live.get(uid)
+    run_dir = str(obj.get(RUN_PROP, ""))
+    if live is not None and (not run_dir or live.run_dir == run_dir):
+        return live
+    if not run_dir or rt.live.get(uid + ":failed") == run_dir:
+        return None
+    try:
+        avatar = load_avatar(run_dir)
+    except Exception as exc:  # a missing dependency or a moved run folder
+        print(f"FITE: cannot reload avatar for {obj.name!r} from {run_dir}: {exc}")
+        rt.live[uid + ":failed"] = run_dir
+        return None
+    n = int(obj.get(POINTS_PROP, 0)) or None
+    live = LiveAvatar(avatar, run_dir, str(obj.get(MODE_PROP, "POINTS")), n)
+    rt.live[uid] = live
+    return live
+
+
+def armature_of(obj: Any) -> Any | None:
+    name = obj.get(ARMATURE_PROP, "")
+    arm = bpy.data.objects.get(name) if name else None
+    return arm if arm is not None and arm.type == "ARMATURE" else None
+
+
+# ------------------------------------------------------------------ geometry
+
+
+def points_node_group(radius: float = DEFAULT_RADIUS) -> Any:
+    """The Geometry Nodes group "FITE Mesh to Points" (Geometry, Radius -> Geometry)."""
+    ng = bpy.data.node_groups.get(NODE_GROUP)
+    if ng is not None:
+        return ng
+    ng = bpy.data.node_groups.new(NODE_GROUP, "GeometryNodeTree")
+    ng.interface.new_socket(name="Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    sock = ng.interface.new_socket(name="Radius", in_out="INPUT", socket_type="NodeSocketFloat")
+    sock.default_value = radius
+    sock.min_value = 0.0
+    ng.interface.new_socket(name="Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    nodes, links = ng.nodes, ng.links
+    gin = nodes.new("NodeGroupInput")
+    gout = nodes.new("NodeGroupOutput")
+    m2p = nodes.new("GeometryNodeMeshToPoints")
+    m2p.mode = "VERTICES"
+    setmat = nodes.new("GeometryNodeSetMaterial")
+    setmat.inputs["Material"].default_value = points_material()
+    gin.location, m2p.location, setmat.location, gout.location = (-400, 0), (-150, 0), \
+        (100, 0), (350, 0)
+    links.new(gin.outputs[0], m2p.inputs["Mesh"])
+    links.new(gin.outputs[1], m2p.inputs["Radius"])
+    links.new(m2p.outputs["Points"], setmat.inputs["Geometry"])
+    links.new(setmat.outputs["Geometry"], gout.inputs[0])
+    return ng
+
+
+def points_material() -> Any:
+    """A material colouring points by their ``fite_normal`` attribute (n * 0.5 + 0.5)."""
+    mat = bpy.data.materials.get(MATERIAL)
+    if mat is not None:
+        return mat
+    mat = bpy.data.materials.new(MATERIAL)
+    mat.use_nodes = True
+    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
+    attr = nodes.new("ShaderNodeAttribute")
+    attr.attribute_name = NORMAL_ATTR
+    attr.location = (-600, 200)
+    mad = nodes.new("ShaderNodeVectorMath")
+    mad.operation = "MULTIPLY_ADD"
+    mad.inputs[1].default_value = (0.5, 0.5, 0.5)
+    mad.inputs[2].default_value = (0.5, 0.5, 0.5)
+    mad.location = (-350, 200)
+    links.new(attr.outputs["Vector"], mad.inputs[0])
+    links.new(mad.outputs["Vector"], bsdf.inputs["Base Color"])
+    return mat
+
+
+def write_geometry(obj: Any, points: np.ndarray, normals: np.ndarray | None) -> None:
+    """Write ``points [N,3]`` (and ``normals [N,3]``) into the object's mesh in place."""
+    mesh = obj.data
+    n = len(mesh.vertices)
+    if points.shape != (n, 3):
+        raise ValueError(f"{obj.name}: avatar gave {points.shape[0]} points, mesh has {n}")
+    mesh.vertices.foreach_set("co", points.reshape(-1))
+    if normals is not None:
+        attr = mesh.attributes.get(NORMAL_ATTR)
+        if attr is None:
+            attr = mesh.attributes.new(NORMAL_ATTR, "FLOAT_VECTOR", "POINT")
+        attr.data.foreach_set("vector", normals.reshape(-1))
+    mesh.update()
+
+
+def new_points_mesh(name: str, points: np.ndarray, normals: np.ndarray | None) -> Any:
+    mesh = bpy.data.meshes.new(name)
+    mesh.vertices.add(len(points))
+    mesh.vertices.foreach_set("co", np.ascontiguousarray(points, np.float32).reshape(-1))
+    if normals is not None:
+        attr = mesh.attributes.new(NORMAL_ATTR, "FLOAT_VECTOR", "POINT")
+        attr.data.foreach_set("vector", np.ascontiguousarray(normals, np.float32).reshape(-1))
+    mesh.update()
+    return mesh
+
+
+def new_faces_mesh(name: str, vertices: np.ndarray, faces: np.ndarray) -> Any:
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata(np.asarray(vertices, np.float64).tolist(), [],
+                     np.asarray(faces, np.int64).tolist())
+    mesh.update()
+    return mesh
+
+
+def add_points_modifier(obj: Any, radius: float = DEFAULT_RADIUS) -> Any:
+    mod = obj.modifiers.new("FITE Points", "NODES")
+    mod.node_group = points_node_group(radius)
+    return mod
+
+
+def current_pose(armature: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``(pose [72], transl [3])`` of the armature now, body frame (A's ``read_pose``)."""
+    from .armature import read_pose
+
+    pose, transl = read_pose(armature)
+    return np.asarray(pose, np.float32).reshape(72), np.asarray(transl, np.float32).reshape(3)
+
+
+def create_avatar_object(
+    context: Any,
+    avatar: AvatarLike,
+    armature: Any,
+    *,
+    run_dir: str = "",
+    mode: str = "POINTS",
+    points: int | None = None,
+    name: str = "FITE Avatar",
+    radius: float = DEFAULT_RADIUS,
+) -> Any:
+    """Create the live avatar object for ``avatar`` driven by ``armature``.
+
+    ``mode`` is ``"POINTS"`` or ``"MESH"``; ``points`` limits the point count (None = all).
+    The object is linked to the active collection, parented to the armature with an
+    identity local transform, and shows the armature's current pose.
+    """
+    if mode not in ("POINTS", "MESH"):
+        raise ValueError(f"mode must be POINTS or MESH, found {mode!r}")
+    live = LiveAvatar(avatar, str(run_dir), mode, points)
+    pose, transl = current_pose(armature)
+    pts, nrm = live.evaluate(pose, transl)
+    if mode == "MESH":
+        mesh = new_faces_mesh(name, pts, np.asarray(avatar.mesh_faces))
+    else:
+        mesh = new_points_mesh(name, pts, nrm)
+    obj = bpy.data.objects.new(name, mesh)
+    context.collection.objects.link(obj)
+    obj.parent = armature
+    obj.matrix_parent_inverse.identity()
+    obj.matrix_basis.identity()
+    uid = uuid.uuid4().hex
+    obj[UID_PROP] = uid
+    obj[RUN_PROP] = str(run_dir)
+    obj[MODE_PROP] = mode
+    obj[ARMATURE_PROP] = armature.name
+    obj[POINTS_PROP] = int(points or 0)
+    if mode == "POINTS":
+        add_points_modifier(obj, radius)
+    live.store(context.scene.frame_current, pose, transl, pts, nrm)
+    runtime().live[uid] = live
+    return obj
+
+
+def update_avatar_object(obj: Any, frame: int) -> bool:
+    """Pose ``obj`` for ``frame`` from its armature (cached). False if it cannot."""
+    t0 = time.perf_counter()
+    live = live_avatar(obj)
+    arm = armature_of(obj)
+    if live is None or arm is None:
+        return False
+    pose, transl = current_pose(arm)
+    pts, nrm = live.lookup(int(frame), pose, transl)
+    write_geometry(obj, pts, nrm)
+    live.last_handler_s = time.perf_counter() - t0
+    return True
+
+
+def avatar_objects(scene: Any) -> list[Any]:
+    return [o for o in scene.objects if is_avatar_object(o) and o.get(RUN_PROP) is not None
+            and not o.get("fite_baked", False)]
+
+
+@persistent
+def on_frame_change(scene: Any, depsgraph: Any = None) -> None:
+    """``frame_change_post``: pose every live avatar object of ``scene``."""
+    for obj in avatar_objects(scene):
+        try:
+            update_avatar_object(obj, scene.frame_current)
+        except Exception as exc:  # never break playback; say why once per frame
+            print(f"FITE: {obj.name}: {exc}")
+
+
+@persistent
+def on_load_post(*_args: Any) -> None:
+    """A new file: forget cached results (the avatars reload on demand)."""
+    for key in [k for k in runtime().live if k.endswith(":failed")]:
+        del runtime().live[key]
+    for live in runtime().live.values():
+        live.clear()
+
+
+HANDLERS = ((bpy.app.handlers.frame_change_post, on_frame_change),
+            (bpy.app.handlers.load_post, on_load_post))
+
+
+def register() -> None:
+    for lst, fn in HANDLERS:
+        if fn not in lst:
+            lst.append(fn)
+
+
+def unregister() -> None:
+    for lst, fn in HANDLERS:
+        while fn in lst:
+            lst.remove(fn)
+    runtime().live.clear()

@@ -1,0 +1,139 @@
+"""``fite data``: check a subject folder against the training-data format (DESIGN.md 5)."""
+
+from __future__ import annotations
+
+import argparse
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fite_core.cli.common import print_json, progress
+from fite_core.errors import FiteError
+from fite_core.scans import (
+    SPLITS,
+    ScanFrame,
+    frame_from_arrays,
+    load_frame_arrays,
+    open_subject,
+    outer_fraction,
+)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("data", help="training data: check a subject folder")
+    dsub = parser.add_subparsers(dest="data_command", metavar="SUBCOMMAND")
+    dsub.required = True
+    check = dsub.add_parser(
+        "check", help="validate every frame file of a subject and measure its outer surface",
+        description="Validate DIR/{train,test}/*.npz (keys, shapes, dtypes, finiteness, unit "
+                    "normals, face indices, equal point counts) and estimate the fraction of "
+                    "scan_pc points lying on the outer surface (winding number just outside "
+                    "along the normal below 0.5). Exit status 1 when any file is bad.")
+    check.add_argument("dir", type=Path, help="subject folder (with subject.toml)")
+    check.add_argument("--json", action="store_true", help="print one JSON object")
+    check.add_argument("--points", type=int, default=2000,
+                       help="scan_pc points per frame tested for outer_fraction (default 2000)")
+    check.add_argument("--max-frames", type=int, default=16,
+                       help="frames per split tested for outer_fraction, evenly spaced "
+                            "(default 16; 0 = all)")
+    check.add_argument("--seed", type=int, default=0)
+    check.add_argument("--quiet", action="store_true", help="no progress bar")
+    check.set_defaults(func=cmd_check)
+
+
+def _outer_indices(count: int, max_frames: int) -> set[int]:
+    if max_frames <= 0 or count <= max_frames:
+        return set(range(count))
+    return {int(round(i)) for i in np.linspace(0, count - 1, max_frames)}
+
+
+def check_subject(root: Path, points: int = 2000, max_frames: int = 16, seed: int = 0,
+                  quiet: bool = False) -> dict[str, Any]:
+    """The report of ``fite data check`` as a dict (see the command's help)."""
+    subject = open_subject(root, require_info=False)
+    rng = np.random.default_rng(seed)
+    report: dict[str, Any] = {"subject": str(root), "name": subject.info.name,
+                              "info_file": (root / "subject.toml").exists(), "splits": {}}
+    good: dict[str, list[tuple[Path, ScanFrame, float | None]]] = {}
+    bad: dict[str, list[dict[str, str]]] = {}
+    nan: dict[str, int] = {}
+    n_files: dict[str, int] = {}
+    counts: Counter[int] = Counter()
+    for split in SPLITS:
+        paths = subject.frame_paths(split)
+        n_files[split] = len(paths)
+        test_outer = _outer_indices(len(paths), max_frames)
+        good[split], bad[split], nan[split] = [], [], 0
+        for i, path in enumerate(progress(paths, f"check {split}", quiet=quiet)):
+            try:
+                data = load_frame_arrays(path)
+                nan[split] += sum(int((~np.isfinite(a)).sum()) for a in data.values()
+                                  if a.dtype.kind == "f")
+                frame = frame_from_arrays(data, path)
+            except FiteError as exc:
+                bad[split].append({"file": path.name, "error": str(exc)})
+                continue
+            frac = None
+            if i in test_outer:
+                n = frame.num_points
+                idx = rng.choice(n, size=min(points, n), replace=False) if points > 0 else []
+                if len(idx):
+                    frac = outer_fraction(frame.scan_v, frame.scan_f, frame.scan_pc[idx],
+                                          frame.scan_n[idx])
+            good[split].append((path, frame, frac))
+            counts[frame.num_points] += 1
+    # N must be equal across the subject's frames: the most common count is the reference.
+    ref_n = counts.most_common(1)[0][0] if counts else None
+    for split in SPLITS:
+        frames = []
+        for path, frame, frac in good[split]:
+            if frame.num_points != ref_n:
+                bad[split].append({"file": path.name, "error": str(FiteError(
+                    "point count differs from the subject's other frames", path=path,
+                    field="scan_pc", expected=f"{ref_n} points", found=str(frame.num_points)))})
+            else:
+                frames.append((frame, frac))
+        poses = np.stack([f.pose for f, _ in frames]) if frames else np.zeros((0, 72))
+        fracs = [x for _, x in frames if x is not None]
+        bad[split].sort(key=lambda b: b["file"])
+        report["splits"][split] = {
+            "frames": n_files[split],
+            "valid_frames": len(frames),
+            "points": ref_n,
+            "nan": nan[split],
+            "outer_fraction": float(np.mean(fracs)) if fracs else None,
+            "outer_frames": len(fracs),
+            "outer_points_per_frame": min(points, ref_n) if ref_n else 0,
+            "pose_min": float(poses.min()) if len(poses) else None,
+            "pose_max": float(poses.max()) if len(poses) else None,
+            "bad_files": [b["file"] for b in bad[split]],
+            "errors": bad[split],
+        }
+    report["ok"] = all(not s["bad_files"] for s in report["splits"].values()) and any(
+        s["valid_frames"] for s in report["splits"].values())
+    return report
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    report = check_subject(args.dir, points=args.points, max_frames=args.max_frames,
+                           seed=args.seed, quiet=args.quiet)
+    if args.json:
+        print_json(report)
+    else:
+        print(f"subject {report['name']} ({report['subject']})"
+              + ("" if report["info_file"] else "  [no subject.toml: defaults assumed]"))
+        for split, s in report["splits"].items():
+            of = "-" if s["outer_fraction"] is None else f"{s['outer_fraction']:.4f}"
+            pr = ("-" if s["pose_min"] is None
+                  else f"[{s['pose_min']:.3f}, {s['pose_max']:.3f}]")
+            print(f"  {split}: {s['frames']} frames, {s['points']} points/frame, nan "
+                  f"{s['nan']}, outer_fraction {of} ({s['outer_frames']} frames x "
+                  f"{s['outer_points_per_frame']} points), pose range {pr}, "
+                  f"{len(s['bad_files'])} bad")
+            for b in s["errors"]:
+                print(f"    BAD {b['error']}")
+        if not any(s["valid_frames"] for s in report["splits"].values()):
+            print("  no valid frames")
+    return 0 if report["ok"] else 1

@@ -1,0 +1,444 @@
+"""Numerics of the diffused skinning field (paper A.2): surface gradients and the grid solve.
+
+Discretisation of Eq. (4) on a regular vertex-centred grid of ``R^3`` nodes with spacing
+``h`` (unknowns: the weight values at the nodes, one column per channel, stored channels-last
+``[R, R, R, C]``; ``w(x)`` is their trilinear interpolant):
+
+* value term   ``lambda_p * sum_k |w(v_k) - w_k|^2``            (sum over body vertices),
+* gradient term ``lambda_g * sum_k |grad w(v_k) - g_k|^2``       (exact derivative of the
+  trilinear interpolant at the vertex; ``g_k`` the along-surface gradient of Eq. (3)),
+* regulariser  ``lambda_reg * int |Hess w|_F^2 dV``              (the full Hessian, so that
+  the regulariser's null space is the linear functions, as the paper says), discretised as
+  ``h^3 * sum (second difference / h^2)^2 = (1/h) * sum (second difference)^2`` over every
+  node where the stencil fits (``d_xx, d_yy, d_zz`` on 3 nodes, the mixed ``d_xy, d_xz,
+  d_yz`` on a cell's 4 nodes, counted twice as in ``|H|_F^2``). Natural boundary conditions.
+
+The first two terms are sums over vertices, as the paper's discrete setting states, so
+``lambda_p`` and ``lambda_g`` keep the paper's meaning; the third is a volume integral in
+metres, so its value does not depend on the resolution. With a body of ~13k vertices the
+value term outweighs the regulariser above a length scale of about 5 mm.
+
+The normal equations ``A X = B`` are SPD (the value term pins the linear null space) and the
+matrix is shared by every channel. They are solved coarse to fine: a fine-enough coarsest
+grid is solved by Jacobi-preconditioned CG to a tight tolerance, its solution is trilinearly
+resampled onto the next grid as the starting guess, and so on up to the requested
+resolution. Everything is matrix-free torch (slicing for the stencils, gather/scatter for the
+vertex terms), all channels of a chunk at once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from fite_core.errors import FiteError
+
+# ---------------------------------------------------------------- surface gradients (Eq. 3)
+
+
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+    """Unique undirected edges ``[E, 2]`` (``i < j``) of a triangle mesh ``[F, 3]``."""
+    f = np.asarray(faces, dtype=np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 0)
+    e = np.sort(e, 1)
+    e = e[e[:, 0] != e[:, 1]]
+    return np.unique(e, axis=0)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals ``[V, 3]`` (zero for isolated vertices)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    vn = np.zeros_like(v)
+    for c in range(3):
+        np.add.at(vn, f[:, c], fn)
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    return np.where(norm > 1e-20, vn / np.maximum(norm, 1e-20), 0.0)
+
+
+def surface_gradients(
+    vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, mode: str = "ls"
+) -> np.ndarray:
+    """Along-surface gradients of per-vertex values (paper Eq. (2)-(3)).
+
+    Args:
+        vertices: ``[V, 3]``.
+        faces: ``[F, 3]``.
+        values: ``[V, C]`` (e.g. the 24 weight channels).
+        mode: ``"mean"`` is Eq. (3) literally, the plain mean over edge neighbours of
+            ``(w_j - w_k) / |e|^2 * e``; it returns ``M a`` for a linear function ``a . x``
+            with ``M`` the mean of the unit edge directions' outer products (about half the
+            tangent identity on a regular mesh). ``"ls"`` (default) is the weighted form the
+            paper mentions: the same sum with ``M`` undone in the tangent plane, i.e. the
+            least-squares tangent gradient, exact for linear functions on flat patches.
+
+    Returns: ``[V, C, 3]`` float32, tangent to the surface in ``"ls"`` mode.
+    """
+    if mode not in ("ls", "mean"):
+        raise FiteError("unknown gradient mode", field="gradient_mode",
+                        expected="'ls' or 'mean'", found=repr(mode))
+    v = np.asarray(vertices, dtype=np.float64)
+    w = np.asarray(values, dtype=np.float64)
+    if w.ndim != 2 or w.shape[0] != v.shape[0]:
+        raise FiteError("wrong shape", field="values", expected=f"[{v.shape[0]},C]",
+                        found=str(list(w.shape)))
+    e = mesh_edges(faces)
+    e = np.concatenate([e, e[:, ::-1]], 0)  # both directions: k -> j
+    k, j = e[:, 0], e[:, 1]
+    d = v[j] - v[k]
+    len2 = (d * d).sum(1)
+    ok = len2 > 1e-18
+    k, j, d, len2 = k[ok], j[ok], d[ok], len2[ok]
+    nv = v.shape[0]
+    count = np.bincount(k, minlength=nv).astype(np.float64)
+    inv = 1.0 / np.maximum(count, 1.0)
+    # Eq. (2) per directed edge, summed per vertex: [V, C, 3]
+    dw = (w[j] - w[k]) / len2[:, None]  # [E, C]
+    grad = np.zeros((nv, w.shape[1], 3))
+    for a in range(3):
+        grad[:, :, a] = np.stack(
+            [np.bincount(k, weights=dw[:, c] * d[:, a], minlength=nv) for c in range(w.shape[1])],
+            1)
+    grad *= inv[:, None, None]
+    if mode == "mean":
+        return grad.astype(np.float32)
+    # M_k = mean of unit-direction outer products; undo it in the tangent plane
+    u = d / np.sqrt(len2)[:, None]
+    m = np.zeros((nv, 3, 3))
+    for a in range(3):
+        for b in range(3):
+            m[:, a, b] = np.bincount(k, weights=u[:, a] * u[:, b], minlength=nv)
+    m *= inv[:, None, None]
+    n = vertex_normals(v, faces)
+    # tangent basis t1, t2 per vertex
+    helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    t1 = np.cross(n, helper)
+    t1 /= np.maximum(np.linalg.norm(t1, axis=1, keepdims=True), 1e-20)
+    t2 = np.cross(n, t1)
+    basis = np.stack([t1, t2], 2)  # [V, 3, 2]
+    m2 = np.einsum("vai,vab,vbj->vij", basis, m, basis)
+    m2inv = np.linalg.pinv(m2, rcond=1e-6)
+    # g = B M2^-1 B^T grad
+    proj = np.einsum("vai,vij,vbj->vab", basis, m2inv, basis)  # [V, 3, 3]
+    out = np.einsum("vab,vcb->vca", proj, grad)
+    flat = np.linalg.norm(n, axis=1) == 0  # isolated vertices: no neighbours, no gradient
+    out[flat] = 0.0
+    return out.astype(np.float32)
+
+
+# ---------------------------------------------------------------- grid and stencils
+
+
+@dataclasses.dataclass(frozen=True)
+class GridSpec:
+    """A cubic vertex-centred grid: node ``(i, j, k)`` sits at ``origin + h * (i, j, k)``.
+
+    Attributes:
+        origin: the minimum corner ``(x, y, z)`` in metres.
+        side: the cube's edge length in metres.
+        resolution: nodes per axis ``R`` (``R^3`` nodes, spacing ``h = side / (R - 1)``).
+    """
+
+    origin: tuple[float, float, float]
+    side: float
+    resolution: int
+
+    @property
+    def spacing(self) -> float:
+        return self.side / (self.resolution - 1)
+
+    @staticmethod
+    def around(points: np.ndarray, resolution: int, scale: float = 1.1) -> GridSpec:
+        """The cube centred on the bounding box of ``points [N, 3]``, side ``scale`` x its
+        largest extent (DESIGN.md section 6)."""
+        if resolution < 4:
+            raise FiteError("grid resolution too small", field="resolution",
+                            expected=">= 4", found=str(resolution))
+        p = np.asarray(points, dtype=np.float64)
+        lo, hi = p.min(0), p.max(0)
+        side = float(scale * (hi - lo).max())
+        if not side > 0:
+            raise FiteError("points have no extent", field="vertices")
+        centre = (lo + hi) / 2
+        origin = tuple(float(c - side / 2) for c in centre)
+        return GridSpec(origin, side, int(resolution))  # type: ignore[arg-type]
+
+    def with_resolution(self, resolution: int) -> GridSpec:
+        return GridSpec(self.origin, self.side, int(resolution))
+
+
+def trilinear_stencil(
+    grid: GridSpec, points: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trilinear interpolation stencils of points ``[N, 3]`` (clamped into the grid).
+
+    Returns ``(index [N, 8] int64 flat node ids, weight [N, 8], dweight [N, 8, 3])``; the
+    interpolant is ``sum_c weight_c X[index_c]`` and its spatial gradient
+    ``sum_c dweight_c X[index_c]`` (already divided by ``h``).
+    """
+    r, h = grid.resolution, grid.spacing
+    u = (np.asarray(points, dtype=np.float64) - np.asarray(grid.origin)) / h
+    u = np.clip(u, 0.0, r - 1.0)
+    i0 = np.minimum(np.floor(u), r - 2).astype(np.int64)
+    f = u - i0
+    idx = np.empty((len(u), 8), np.int64)
+    wt = np.empty((len(u), 8))
+    dwt = np.empty((len(u), 8, 3))
+    for c in range(8):
+        o = ((c >> 2) & 1, (c >> 1) & 1, c & 1)
+        ii = i0 + np.array(o)
+        idx[:, c] = (ii[:, 0] * r + ii[:, 1]) * r + ii[:, 2]
+        lin = [f[:, a] if o[a] else 1.0 - f[:, a] for a in range(3)]
+        sgn = [1.0 if o[a] else -1.0 for a in range(3)]
+        wt[:, c] = lin[0] * lin[1] * lin[2]
+        dwt[:, c, 0] = sgn[0] * lin[1] * lin[2] / h
+        dwt[:, c, 1] = lin[0] * sgn[1] * lin[2] / h
+        dwt[:, c, 2] = lin[0] * lin[1] * sgn[2] / h
+    return idx, wt, dwt
+
+
+# ---------------------------------------------------------------- the operator
+
+
+def _diff(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Forward difference along ``dim`` (one shorter)."""
+    n = x.shape[dim]
+    return x.narrow(dim, 1, n - 1) - x.narrow(dim, 0, n - 1)
+
+
+def _diff_t(y: torch.Tensor, dim: int) -> torch.Tensor:
+    """Adjoint of :func:`_diff` (one longer): ``out[i] = y[i-1] - y[i]``."""
+    nd = y.ndim
+    pad_lo = [0, 0] * nd
+    pad_hi = [0, 0] * nd
+    # F.pad pads from the last dimension backwards
+    pos = 2 * (nd - 1 - dim)
+    pad_lo[pos] = 1
+    pad_hi[pos + 1] = 1
+    return F.pad(y, pad_lo) - F.pad(y, pad_hi)
+
+
+class GridOperator:
+    """The normal-equation operator ``A`` of the discretised Eq. (4) on one grid.
+
+    ``apply(X)`` for ``X [R, R, R, C]`` returns ``A X``; ``rhs(values, grads)`` builds ``B``;
+    ``diagonal()`` returns ``diag(A)`` ``[R, R, R, 1]`` for Jacobi preconditioning.
+    """
+
+    def __init__(self, grid: GridSpec, points: np.ndarray, lambda_p: float, lambda_g: float,
+                 lambda_reg: float) -> None:
+        self.grid = grid
+        self.r = grid.resolution
+        self.reg_scale = float(lambda_reg) / grid.spacing
+        idx, wt, dwt = trilinear_stencil(grid, points)
+        self.idx = torch.from_numpy(idx)  # [V, 8]
+        # rows of the vertex terms: sqrt(lambda_p) P, sqrt(lambda_g) G_x, G_y, G_z -> [4, V, 8]
+        coef = np.concatenate([math.sqrt(lambda_p) * wt[None],
+                               math.sqrt(lambda_g) * np.moveaxis(dwt, 2, 0)], 0)
+        self.coef = torch.from_numpy(coef.astype(np.float32))
+        self.sqrt_lp = math.sqrt(lambda_p)
+        self.sqrt_lg = math.sqrt(lambda_g)
+
+    # -- vertex terms
+    def _rows(self, x_flat: torch.Tensor) -> torch.Tensor:
+        """``M X`` for flat ``X [R^3, C]`` -> ``[4, V, C]``."""
+        g = x_flat[self.idx]  # [V, 8, C]
+        return torch.einsum("kvs,vsc->kvc", self.coef, g)
+
+    def _rows_t(self, y: torch.Tensor, c: int) -> torch.Tensor:
+        """``M^T y`` for ``y [4, V, C]`` -> flat ``[R^3, C]``."""
+        contrib = torch.einsum("kvs,kvc->vsc", self.coef, y)
+        out = torch.zeros(self.r ** 3, c, dtype=y.dtype)
+        out.index_add_(0, self.idx.reshape(-1), contrib.reshape(-1, c))
+        return out
+
+    def rhs(self, values: torch.Tensor, grads: torch.Tensor) -> torch.Tensor:
+        """``B = M^T [sqrt(lp) w; sqrt(lg) g]`` for ``values [V, C]``, ``grads [V, C, 3]`` ->
+        ``[R, R, R, C]``."""
+        y = torch.cat([self.sqrt_lp * values[None], self.sqrt_lg * grads.permute(2, 0, 1)], 0)
+        c = values.shape[1]
+        return self._rows_t(y.float(), c).reshape(self.r, self.r, self.r, c)
+
+    # -- regulariser
+    def _reg(self, x: torch.Tensor) -> torch.Tensor:
+        fx, fy, fz = _diff(x, 0), _diff(x, 1), _diff(x, 2)
+        ax = _diff_t(_diff(fx, 0), 0) + 2.0 * _diff_t(_diff(fx, 1), 1) \
+            + 2.0 * _diff_t(_diff(fx, 2), 2)
+        out = _diff_t(ax, 0)
+        del ax, fx
+        ay = _diff_t(_diff(fy, 1), 1) + 2.0 * _diff_t(_diff(fy, 2), 2)
+        out += _diff_t(ay, 1)
+        del ay, fy
+        out += _diff_t(_diff_t(_diff(fz, 2), 2), 2)
+        return out
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:
+        """``A X`` for ``X [R, R, R, C]``."""
+        r, c = self.r, x.shape[-1]
+        out = self._reg(x)
+        out.mul_(self.reg_scale)
+        flat = out.view(-1, c)
+        flat += self._rows_t(self._rows(x.reshape(-1, c)), c)
+        return out
+
+    def diagonal(self) -> torch.Tensor:
+        """``diag(A)`` as ``[R, R, R, 1]``."""
+        r = self.r
+        i = np.arange(r)
+        # d_xx: centres m = 1..r-2 give coefficient^2 1, 4, 1 to m-1, m, m+1
+        dxx = np.zeros(r)
+        for off, c2 in ((-1, 1.0), (0, 4.0), (1, 1.0)):
+            m = i - off
+            dxx += np.where((m >= 1) & (m <= r - 2), c2, 0.0)
+        ncell = np.where((i == 0) | (i == r - 1), 1.0, 2.0)  # cells touching a node, per axis
+        a, b, cc = np.ix_(dxx, dxx, dxx)
+        na, nb, nc = np.ix_(ncell, ncell, ncell)
+        diag = (a + b + cc) + 2.0 * (na * nb + na * nc + nb * nc)
+        out = torch.from_numpy((self.reg_scale * diag).astype(np.float32)).reshape(-1)
+        sq = (self.coef ** 2).sum(0)  # [V, 8]
+        out.index_add_(0, self.idx.reshape(-1), sq.reshape(-1))
+        return out.reshape(r, r, r, 1)
+
+
+# ---------------------------------------------------------------- solver
+
+
+def pcg(
+    op: GridOperator,
+    b: torch.Tensor,
+    x0: torch.Tensor,
+    max_iter: int,
+    tol: float,
+    on_iter: Callable[[int, float], None] | None = None,
+) -> tuple[torch.Tensor, int, float]:
+    """Jacobi-preconditioned CG for every channel at once (one step length per channel).
+
+    ``b, x0 [R, R, R, C]``; stops when every channel's residual norm is below ``tol`` times
+    its right-hand side norm or after ``max_iter`` iterations. Returns ``(x, iterations,
+    worst relative residual)``.
+    """
+    c = b.shape[-1]
+    inv_d = 1.0 / op.diagonal()
+    x = x0.clone()
+    r = b - op.apply(x)
+    bnorm = b.reshape(-1, c).norm(dim=0).clamp_min(1e-30)
+    z = r * inv_d
+    p = z.clone()
+    rz = (r * z).reshape(-1, c).sum(0)
+    rel = float((r.reshape(-1, c).norm(dim=0) / bnorm).max())
+    it = 0
+    while it < max_iter and rel > tol:
+        ap = op.apply(p)
+        pap = (p * ap).reshape(-1, c).sum(0)
+        alpha = torch.where(pap > 0, rz / pap.clamp_min(1e-30), torch.zeros_like(rz))
+        x.add_(p * alpha)
+        r.sub_(ap * alpha)
+        del ap
+        z = r * inv_d
+        rz_new = (r * z).reshape(-1, c).sum(0)
+        beta = torch.where(rz > 0, rz_new / rz.clamp_min(1e-30), torch.zeros_like(rz))
+        p = z + p * beta
+        rz = rz_new
+        it += 1
+        rel = float((r.reshape(-1, c).norm(dim=0) / bnorm).max())
+        if on_iter is not None:
+            on_iter(it, rel)
+    return x, it, rel
+
+
+def level_resolutions(resolution: int, coarsest: int) -> list[int]:
+    """Grid sizes from coarse to fine: halving from ``resolution`` while above ``coarsest``."""
+    levels = [int(resolution)]
+    while (levels[-1] + 1) // 2 >= coarsest:
+        levels.append((levels[-1] + 1) // 2)
+    return levels[::-1]
+
+
+def resample(x: torch.Tensor, resolution: int) -> torch.Tensor:
+    """Trilinear resampling of node values ``[R, R, R, C]`` onto an ``R'`` grid of the same
+    box (node-aligned corners)."""
+    t = x.permute(3, 0, 1, 2)[None]
+    y = F.interpolate(t, size=(resolution,) * 3, mode="trilinear", align_corners=True)
+    return y[0].permute(1, 2, 3, 0).contiguous()
+
+
+@dataclasses.dataclass
+class SolveStats:
+    """What one coarse-to-fine solve did: per level ``(resolution, iterations, residual)``."""
+
+    levels: list[tuple[int, int, float]] = dataclasses.field(default_factory=list)
+
+
+def solve_field(
+    grid: GridSpec,
+    points: np.ndarray,
+    values: np.ndarray,
+    grads: np.ndarray,
+    lambda_p: float,
+    lambda_g: float,
+    lambda_reg: float,
+    coarsest: int = 24,
+    coarse_iters: int = 400,
+    fine_iters: int = 60,
+    tol: float = 1e-5,
+    channel_chunk: int = 24,
+    on_iter: Callable[[int], None] | None = None,
+) -> tuple[np.ndarray, SolveStats]:
+    """Solve Eq. (4) for all channels, coarse to fine.
+
+    Args:
+        grid: the target grid (its resolution is the finest level).
+        points: constraint positions ``[V, 3]`` (the canonical body vertices).
+        values: ``[V, C]`` target values; grads: ``[V, C, 3]`` target gradients.
+        coarsest: the coarsest level's resolution (solved with up to ``coarse_iters``).
+        fine_iters: CG iterations at each finer level (warm-started).
+        tol: relative residual at which a level stops early.
+        channel_chunk: channels solved together (memory ~ 12 x chunk x R^3 x 4 bytes).
+        on_iter: called with the number of CG iterations just done (for progress bars).
+
+    Returns: ``(X [R, R, R, C] float32 node values, stats)``.
+    """
+    values_t = torch.as_tensor(np.asarray(values, dtype=np.float32))
+    grads_t = torch.as_tensor(np.asarray(grads, dtype=np.float32))
+    c_total = values_t.shape[1]
+    levels = level_resolutions(grid.resolution, coarsest)
+    ops = {r: GridOperator(grid.with_resolution(r), points, lambda_p, lambda_g, lambda_reg)
+           for r in levels}
+    out = np.empty((grid.resolution,) * 3 + (c_total,), np.float32)
+    stats = SolveStats()
+    chunk = max(1, int(channel_chunk))
+    for c0 in range(0, c_total, chunk):
+        cs = slice(c0, min(c_total, c0 + chunk))
+        x = None
+        for li, r in enumerate(levels):
+            op = ops[r]
+            b = op.rhs(values_t[:, cs], grads_t[:, cs])
+            x0 = torch.zeros_like(b) if x is None else resample(x, r)
+            iters = coarse_iters if li == 0 else fine_iters
+
+            def cb(it: int, rel: float) -> None:
+                if on_iter is not None:
+                    on_iter(1)
+
+            x, n_it, rel = pcg(op, b, x0, iters, tol, cb)
+            if on_iter is not None and n_it < iters:
+                on_iter(iters - n_it)
+            if c0 == 0:
+                stats.levels.append((r, n_it, rel))
+            del b, x0
+        out[..., cs] = x.numpy()
+    return out, stats
+
+
+def total_iterations(resolution: int, coarsest: int, coarse_iters: int, fine_iters: int,
+                     channels: int, channel_chunk: int) -> int:
+    """The number of CG iterations :func:`solve_field` budgets (for a progress total)."""
+    levels = level_resolutions(resolution, coarsest)
+    per_chunk = coarse_iters + fine_iters * (len(levels) - 1)
+    return per_chunk * math.ceil(channels / max(1, channel_chunk))

@@ -1,0 +1,8 @@
+"""Shared test settings: keep torch to one thread so parallel test runs stay predictable."""
+
+import os
+
+import torch
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+torch.set_num_threads(1)
