@@ -52,7 +52,7 @@ class GarmentConfig:
     outfit: str = "dress"
     resolution: float = 0.025
     ease: float = 0.015
-    flare: float = 0.2
+    flare: float = 0.16
     smooth_weights: int = 8
 
 

@@ -5,7 +5,8 @@ map ("posmap") stores the POSED position of the template surface point seen ther
 root rotation removed (the template is posed with ``pose[:3] = 0`` and no translation).
 Which template point a pixel sees never changes for a subject, so the canonical template
 mesh is rasterised once (triangle id + barycentrics per pixel, depth-tested) and every
-frame's posmaps are a gather of the posed template vertices.
+frame's posmaps are a gather: the canonical surface point and skinning weights of every
+covered pixel are stored once, and a frame only blends 24 joint transforms per pixel.
 
 Views (y_rot, x_rot) in degrees, as the reference: rightfront (45, 30), rightback (135, -30),
 leftback (225, 30), leftfront (315, -30); each rotates about y, then about x, and projects
@@ -26,7 +27,7 @@ import torch
 
 from fite_core.errors import FiteError
 from fite_core.fileio import atomic_path
-from fite_core.lbs import _as_batch, blend_transforms, relative_transforms
+from fite_core.lbs import _as_batch, relative_transforms
 from fite_core.template import ClothedTemplate
 
 VIEW_NAMES: tuple[str, ...] = ("rightfront", "rightback", "leftback", "leftfront")
@@ -165,12 +166,15 @@ class PosmapRenderer:
         self.tri_id = np.stack(tri_ids)
         self.bary = np.stack(barys)
         flat = self.tri_id.reshape(-1)
-        self._pix = torch.as_tensor(np.nonzero(flat >= 0)[0])
+        covered = flat >= 0
         faces = np.asarray(template.mesh_faces, dtype=np.int64)
-        self._pix_verts = torch.as_tensor(faces[flat[flat >= 0]])  # [P,3]
-        self._pix_bary = torch.as_tensor(self.bary.reshape(-1, 3)[flat >= 0])  # [P,3]
-        self._mesh_v = torch.as_tensor(np.asarray(template.mesh_vertices, dtype=np.float32))
-        self._mesh_w = torch.as_tensor(np.asarray(template.mesh_weights, dtype=np.float32))
+        vid = faces[flat[covered]]  # [P,3]
+        bc = self.bary.reshape(-1, 3)[covered][:, :, None].astype(np.float64)
+        pts = (np.asarray(template.mesh_vertices, dtype=np.float64)[vid] * bc).sum(1)
+        w = (np.asarray(template.mesh_weights, dtype=np.float64)[vid] * bc).sum(1)
+        self._pix = torch.as_tensor(np.nonzero(covered)[0])
+        self._pix_p = torch.as_tensor(pts.astype(np.float32))  # [P,3]
+        self._pix_w = torch.as_tensor(w.astype(np.float32))  # [P,24]
         self._joints = torch.as_tensor(np.asarray(template.body_joints, dtype=np.float32))
         self._canon = torch.as_tensor(np.asarray(template.canonical_pose, dtype=np.float32))
 
@@ -197,44 +201,26 @@ class PosmapRenderer:
             out.append(np.stack([uvd[:, 0], -uvd[:, 1]], 1))
         return np.stack(out).astype(np.float32)
 
-    def posed_vertices(self, poses: torch.Tensor) -> torch.Tensor:
-        """Template mesh vertices ``[B, Vm, 3]`` posed by ``poses [B, 72]`` from the canonical
-        pose with the root rotation removed and no translation."""
+    def posmaps(self, poses: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """Posmaps ``[B, 4, 3, H, W]`` for ``poses [B, 72]`` (or ``[72]`` -> ``[1, ...]``):
+        each covered pixel holds the LBS-posed position of the canonical surface point it
+        shows (pose with the root rotation removed, no translation); background is 0."""
         poses = _as_batch(torch.as_tensor(poses, dtype=torch.float32), 72, "pose").clone()
         poses[:, :3] = 0.0
         dev = poses.device
+        b, res = poses.shape[0], self.resolution
         t = relative_transforms(poses, self._canon.to(dev), self._joints.to(dev),
-                                self.template.parents)
-        blended = blend_transforms(self._mesh_w.to(dev), t)  # [B,Vm,4,4]
-        v = self._mesh_v.to(dev)
-        return (blended[..., :3, :3] @ v[None, :, :, None])[..., 0] + blended[..., :3, 3]
-
-    def posmaps(self, poses: torch.Tensor | np.ndarray) -> torch.Tensor:
-        """Posmaps ``[B, 4, 3, H, W]`` for ``poses [B, 72]`` (or ``[72]`` -> ``[1, ...]``);
-        background pixels are 0."""
-        pv = self.posed_vertices(torch.as_tensor(poses, dtype=torch.float32))
-        return self.gather(pv)
-
-    def gather(self, posed_vertices: torch.Tensor) -> torch.Tensor:
-        """Posmaps ``[B, 4, 3, H, W]`` from posed template mesh vertices ``[B, Vm, 3]``."""
-        b = posed_vertices.shape[0]
-        dev = posed_vertices.device
-        res = self.resolution
-        vid = self._pix_verts.to(dev)
-        bary = self._pix_bary.to(dev)
-        vals = (posed_vertices[:, vid] * bary[None, :, :, None]).sum(2)  # [B,P,3]
-        out = torch.zeros(b, 4 * res * res, 3, dtype=posed_vertices.dtype, device=dev)
+                                self.template.parents)  # [B,24,4,4]
+        a = (self._pix_w.to(dev) @ t.reshape(b, 24, 16)).reshape(b, -1, 4, 4)
+        vals = (a[..., :3, :3] @ self._pix_p.to(dev)[None, :, :, None])[..., 0] + a[..., :3, 3]
+        out = torch.zeros(b, 4 * res * res, 3, dtype=vals.dtype, device=dev)
         out[:, self._pix.to(dev)] = vals
         return out.reshape(b, 4, res, res, 3).permute(0, 1, 4, 2, 3).contiguous()
 
     def canonical_pixel_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per covered pixel: ``(flat index into [4*H*W] [P], canonical point [P,3],
         interpolated skinning weights [P,24])``."""
-        vid = self._pix_verts.numpy()
-        b = self._pix_bary.numpy()[:, :, None]
-        pts = (np.asarray(self.template.mesh_vertices)[vid] * b).sum(1)
-        w = (np.asarray(self.template.mesh_weights)[vid] * b).sum(1)
-        return self._pix.numpy(), pts.astype(np.float32), w.astype(np.float32)
+        return self._pix.numpy(), self._pix_p.numpy(), self._pix_w.numpy()
 
 
 def posmap_image(posmaps: torch.Tensor | np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:

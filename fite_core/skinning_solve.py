@@ -266,21 +266,50 @@ class GridOperator:
         return self._rows_t(y.float(), c).reshape(self.r, self.r, self.r, c)
 
     # -- regulariser
+    @staticmethod
+    def _neumann_laplacian(x: torch.Tensor) -> torch.Tensor:
+        """``sum_a D_a^T D_a x`` (first differences ``D_a``): the 7-point Laplacian with
+        Neumann ends, positive semidefinite."""
+        out = torch.zeros_like(x)
+        for dim in range(3):
+            n = x.shape[dim]
+            f = x.narrow(dim, 1, n - 1) - x.narrow(dim, 0, n - 1)
+            out.narrow(dim, 0, n - 1).sub_(f)
+            out.narrow(dim, 1, n - 1).add_(f)
+        return out
+
     def _reg(self, x: torch.Tensor) -> torch.Tensor:
+        """``sum_a D_aa^T D_aa x + 2 sum_{a<b} D_ab^T D_ab x`` (unscaled Hessian energy).
+
+        With ``N`` the 1D Neumann second-difference matrix and ``K`` the 1D second
+        difference on interior centres, the operator is ``sum_a K_a^T K_a + 2 sum_{a<b}
+        N_a N_b = (sum_a N_a)^2 + sum_a (K^T K - N^2)_a``, and ``K^T K - N^2`` is ``-N`` on
+        the two end pairs of nodes only; so two Laplacians and a correction in the four
+        outermost slices per axis.
+        """
+        out = self._neumann_laplacian(self._neumann_laplacian(x))
+        for dim in range(3):
+            n = x.shape[dim]
+            for a, b in ((0, 1), (n - 1, n - 2)):
+                d = x.narrow(dim, a, 1) - x.narrow(dim, b, 1)
+                out.narrow(dim, a, 1).sub_(d)
+                out.narrow(dim, b, 1).add_(d)
+        return out
+
+    def _reg_reference(self, x: torch.Tensor) -> torch.Tensor:
+        """The same operator written term by term (slow; for tests)."""
         fx, fy, fz = _diff(x, 0), _diff(x, 1), _diff(x, 2)
         ax = _diff_t(_diff(fx, 0), 0) + 2.0 * _diff_t(_diff(fx, 1), 1) \
             + 2.0 * _diff_t(_diff(fx, 2), 2)
         out = _diff_t(ax, 0)
-        del ax, fx
         ay = _diff_t(_diff(fy, 1), 1) + 2.0 * _diff_t(_diff(fy, 2), 2)
         out += _diff_t(ay, 1)
-        del ay, fy
         out += _diff_t(_diff_t(_diff(fz, 2), 2), 2)
         return out
 
     def apply(self, x: torch.Tensor) -> torch.Tensor:
         """``A X`` for ``X [R, R, R, C]``."""
-        r, c = self.r, x.shape[-1]
+        c = x.shape[-1]
         out = self._reg(x)
         out.mul_(self.reg_scale)
         flat = out.view(-1, c)

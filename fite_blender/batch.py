@@ -1,0 +1,196 @@
+"""Headless entry: build a scene (motion + avatar), save it, optionally render frames.
+
+    python -m fite_blender.batch --avatar RUN --motion FILE --out scene.blend \
+        [--render DIR --frames a:b] [--mode points|mesh] [--points N] [--body open]
+    blender -b -P fite_blender/batch.py -- --avatar RUN --motion FILE --out scene.blend
+    python -m fite_blender.batch --avatar RUN --motion FILE --bench [--bench-frames N]
+
+``--bench`` prints JSON lines: the live handler's per-frame cost (armature read, inference,
+geometry write) beside fite_core's bare inference for the same poses, in the same run.
+Errors: exit status 2 and one line on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+
+def parse_frames(text: str) -> tuple[int, int]:
+    a, sep, b = text.partition(":")
+    try:
+        lo = int(a)
+        hi = int(b) if sep else lo
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--frames wants a:b, found {text!r}") from None
+    if hi < lo:
+        raise argparse.ArgumentTypeError(f"--frames: empty range {text!r}")
+    return lo, hi
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fite_blender.batch",
+                                description="Build (and render) a FITE avatar scene headless.")
+    p.add_argument("--avatar", required=True, help="stage-two run folder")
+    p.add_argument("--motion", required=True,
+                   help="AMASS .npz, a FITE/POP frame folder, or a built-in motion name")
+    p.add_argument("--out", help="the .blend to write")
+    p.add_argument("--body", default="open", help="'open' or an SMPL .pkl/.npz")
+    p.add_argument("--mode", choices=("points", "mesh"), default="points")
+    p.add_argument("--points", type=int, default=0, help="point budget (0 = all)")
+    p.add_argument("--render", help="folder for rendered PNG frames (Cycles, CPU)")
+    p.add_argument("--frames", type=parse_frames, help="frames to render, a:b (inclusive)")
+    p.add_argument("--resolution", type=int, default=256, help="render height in pixels")
+    p.add_argument("--samples", type=int, default=16, help="Cycles samples")
+    p.add_argument("--bench", action="store_true", help="print handler-vs-inference timings")
+    p.add_argument("--bench-frames", type=int, default=5)
+    return p
+
+
+def blender_argv(argv: list[str] | None = None) -> list[str]:
+    """Arguments after ``--`` when run inside Blender (``blender -b -P batch.py -- ...``)."""
+    argv = list(sys.argv if argv is None else argv)
+    if "--" in argv:
+        return argv[argv.index("--") + 1:]
+    return argv[1:] if argv is sys.argv or argv[:1] == sys.argv[:1] else argv
+
+
+def setup_render(scene: Any, height: int, samples: int) -> None:
+    """Cycles on CPU, a camera looking at the figure (which faces -Y), a sun, a floor."""
+    import bpy
+
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = samples
+    scene.render.resolution_y = height
+    scene.render.resolution_x = max(16, int(height * 0.75))
+    scene.render.resolution_percentage = 100
+    scene.render.image_settings.file_format = "PNG"
+    cam_data = bpy.data.cameras.new("FITE Camera")
+    cam = bpy.data.objects.new("FITE Camera", cam_data)
+    scene.collection.objects.link(cam)
+    cam.location = (0.0, -4.5, 1.0)
+    cam.rotation_euler = (math.radians(90), 0.0, 0.0)
+    cam_data.lens = 40
+    scene.camera = cam
+    sun = bpy.data.objects.new("FITE Sun", bpy.data.lights.new("FITE Sun", "SUN"))
+    sun.data.energy = 3.0
+    sun.rotation_euler = (math.radians(40), 0.0, math.radians(20))
+    scene.collection.objects.link(sun)
+    if scene.world is None:
+        scene.world = bpy.data.worlds.new("FITE World")
+    scene.world.color = (0.3, 0.3, 0.32)
+
+
+def render_frames(scene: Any, out_dir: Path, frames: tuple[int, int]) -> list[str]:
+    import bpy
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for f in range(frames[0], frames[1] + 1):
+        scene.frame_set(f)
+        path = out_dir / f"frame_{f:05d}.png"
+        scene.render.filepath = str(path)
+        bpy.ops.render.render(write_still=True)
+        written.append(str(path))
+    return written
+
+
+def bench(context: Any, obj: Any, frames: int) -> list[dict]:
+    """Per-frame live handler cost vs bare inference on the same poses, same process."""
+    from . import avatar_object
+
+    scene = context.scene
+    live = avatar_object.live_avatar(obj)
+    arm = avatar_object.armature_of(obj)
+    n = max(1, min(frames, scene.frame_end - scene.frame_start + 1))
+    rows = []
+    bare, handler = [], []
+    for i in range(n):
+        f = scene.frame_start + i
+        scene.frame_set(f)
+        pose, transl = avatar_object.current_pose(arm)
+        t0 = time.perf_counter()
+        live.evaluate(pose, transl)
+        bare.append(time.perf_counter() - t0)
+        live.clear()
+        t0 = time.perf_counter()
+        avatar_object.update_avatar_object(obj, f)
+        handler.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    for i in range(n):
+        scene.frame_set(scene.frame_start + i)
+    cached = (time.perf_counter() - t0) / n
+    b, h = sorted(bare)[n // 2], sorted(handler)[n // 2]
+    rows.append({"case": "handler_vs_inference", "points": len(obj.data.vertices),
+                 "mode": live.mode, "frames": n, "inference_s": b, "handler_s": h,
+                 "overhead": h / b - 1.0, "cached_frame_set_s": cached})
+    return rows
+
+
+def run(args: argparse.Namespace) -> int:
+    import bpy
+
+    import fite_blender
+    from fite_blender import operators
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    fite_blender.register()
+    try:
+        context = bpy.context
+        arm = operators.import_motion(context, args.motion, args.body)
+        obj = operators.load_avatar_onto(context, args.avatar, arm, args.mode.upper(),
+                                         args.points)
+        scene = context.scene
+        info: dict[str, Any] = {"armature": arm.name, "avatar": obj.name,
+                                "vertices": len(obj.data.vertices),
+                                "frames": [scene.frame_start, scene.frame_end]}
+        if args.bench:
+            for row in bench(context, obj, args.bench_frames):
+                print(json.dumps(row), flush=True)
+        if args.render:
+            setup_render(scene, args.resolution, args.samples)
+            frames = args.frames or (scene.frame_start, scene.frame_start)
+            info["rendered"] = render_frames(scene, Path(args.render), frames)
+        if args.out:
+            out = Path(args.out).resolve()
+            out.parent.mkdir(parents=True, exist_ok=True)
+            bpy.ops.wm.save_as_mainfile(filepath=str(out))
+            info["blend"] = str(out)
+        if not args.bench:
+            print(json.dumps(info), flush=True)
+    finally:
+        fite_blender.unregister()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(blender_argv(argv) if argv is None else argv)
+    if not (args.out or args.render or args.bench):
+        print("fite_blender.batch: error: give --out, --render or --bench", file=sys.stderr)
+        return 2
+    try:
+        return run(args)
+    except Exception as exc:  # one clear line, non-zero status
+        try:
+            from fite_core.errors import FiteError
+        except ImportError:
+            FiteError = RuntimeError  # noqa: N806
+        kind = "" if isinstance(exc, FiteError | ValueError | OSError) else \
+            f"{type(exc).__name__}: "
+        print(f"fite_blender.batch: error: {kind}{exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    if __package__ in (None, ""):  # blender -b -P fite_blender/batch.py -- ...
+        sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+        from fite_blender.batch import main as _main
+
+        sys.exit(_main(blender_argv()))
+    sys.exit(main())

@@ -1,0 +1,808 @@
+"""Operators of the extension and the settings they share.
+
+Ids (scripts and tests call them): ``fite.import_motion``, ``fite.load_avatar``,
+``fite.bake``, ``fite.train_start``, ``fite.train_cancel``, plus the template-inspection
+operators ``fite.template_show``, ``fite.template_weights``, ``fite.field_slice``,
+``fite.posmaps``, ``fite.features_pca``.
+
+The work is done by plain functions (:func:`import_motion`, :func:`load_avatar_onto`,
+:func:`start_training`, ...) that the batch entry calls as well; the operators only read
+their properties, call them and report a :class:`FiteError` as one line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import bpy
+import numpy as np
+from bpy.props import BoolProperty, EnumProperty, IntProperty, PointerProperty, StringProperty
+from bpy_extras.io_utils import ImportHelper
+
+from . import avatar_object
+from .preferences import missing_dependencies, runtime
+
+JOINT_ITEMS = [(n, n, f"SMPL joint {i}") for i, n in enumerate((
+    "pelvis", "L_hip", "R_hip", "spine1", "L_knee", "R_knee", "spine2", "L_ankle", "R_ankle",
+    "spine3", "L_foot", "R_foot", "neck", "L_collar", "R_collar", "head", "L_shoulder",
+    "R_shoulder", "L_elbow", "R_elbow", "L_wrist", "R_wrist", "L_hand", "R_hand"))]
+PROFILE_ITEMS = [("tiny", "Tiny", "seconds; smoke tests"),
+                 ("cpu", "CPU", "the best result in about half an hour on a CPU"),
+                 ("paper", "Paper", "the published settings (GPU)")]
+MODE_ITEMS = [("POINTS", "Points", "the avatar's point cloud, rendered as small spheres"),
+              ("MESH", "Mesh", "the template-topology mesh")]
+Y_UP_TO_Z_UP = (math.pi / 2.0, 0.0, 0.0)  # body (x, y, z) -> Blender (x, -z, y)
+
+
+# ---------------------------------------------------------------- settings
+
+
+class FiteSceneSettings(bpy.types.PropertyGroup):
+    """Panel inputs, saved with the .blend (``scene.fite``)."""
+
+    body: StringProperty(name="Body", default="open",
+                         description="'open' (the shipped body) or an SMPL .pkl/.npz file")
+    run_dir: StringProperty(name="Avatar Run", subtype="DIR_PATH",
+                            description="a stage-two run folder (config.toml, checkpoint.pt)")
+    armature: PointerProperty(name="Armature", type=bpy.types.Object,
+                              poll=lambda self, obj: obj.type == "ARMATURE")
+    mode: EnumProperty(name="Show As", items=MODE_ITEMS, default="POINTS")
+    points: IntProperty(name="Points", default=0, min=0,
+                        description="preview point budget (0 = all points)")
+    bake_dir: StringProperty(name="Bake Folder", subtype="DIR_PATH", default="//fite_bake/")
+    bake_ply: BoolProperty(name="PLY per Frame", default=False)
+    bake_alembic: BoolProperty(name="Alembic", default=False)
+    train_kind: EnumProperty(name="Stage", default="AVATAR", items=[
+        ("TEMPLATE", "Template", "stage one: the implicit template (fite template train)"),
+        ("AVATAR", "Avatar", "stage two: the point avatar (fite avatar train)")])
+    subject_dir: StringProperty(name="Subject", subtype="DIR_PATH",
+                                description="a subject folder (subject.toml, train/, test/)")
+    template_path: StringProperty(name="Template", subtype="FILE_PATH",
+                                  description="the clothed template .npz (stage two input)")
+    profile: EnumProperty(name="Profile", items=PROFILE_ITEMS, default="cpu")
+    train_out: StringProperty(name="Run Folder", subtype="DIR_PATH", default="//fite_run/")
+    joint: EnumProperty(name="Joint", items=JOINT_ITEMS, default="L_shoulder")
+    field_path: StringProperty(name="Skinning Field", subtype="FILE_PATH")
+    slice_axis: EnumProperty(name="Slice Normal", default="Z", items=[
+        ("X", "X", "a sagittal slice"), ("Y", "Y", "a horizontal slice"),
+        ("Z", "Z", "a frontal slice")])
+    slice_offset: bpy.props.FloatProperty(name="Offset", default=0.0, unit="LENGTH",
+                                          description="slice position from the body centre")
+
+
+class FiteTrainingStatus(bpy.types.PropertyGroup):
+    """Live training progress (``window_manager.fite_train``; not saved)."""
+
+    running: BoolProperty(default=False)
+    step: IntProperty(default=0)
+    total: IntProperty(default=0)
+    loss: bpy.props.FloatProperty(default=0.0)
+    elapsed: bpy.props.FloatProperty(default=0.0)
+    message: StringProperty(default="")
+    run_dir: StringProperty(default="")
+
+
+def _settings(context: Any) -> FiteSceneSettings:
+    return context.scene.fite
+
+
+def _require(modules: list[str]) -> None:
+    from fite_core.errors import FiteError
+
+    missing = [m for m in modules if m in missing_dependencies()]
+    if missing:
+        raise FiteError("missing Python packages; see the FITE extension preferences",
+                        field="dependencies", expected="installed", found=", ".join(missing))
+
+
+def _fite_error() -> type[Exception]:
+    try:
+        from fite_core.errors import FiteError
+    except ImportError:
+        return RuntimeError
+    return FiteError
+
+
+class _Reporting:
+    """Mixin: run ``self._run(context)``; FiteError / missing modules -> one-line report."""
+
+    def execute(self, context):
+        try:
+            return self._run(context)
+        except (_fite_error(), ImportError, ValueError, OSError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+
+
+# ---------------------------------------------------------------- motion
+
+
+def find_frame_folder(path: Path) -> Path:
+    """A FITE/POP per-frame file stands for its folder of frames; anything else for itself."""
+    if path.is_dir() or path.suffix.lower() != ".npz":
+        return path
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            keys = set(data.files)
+    except Exception:
+        return path
+    if "pose" in keys and "poses" not in keys and len(list(path.parent.glob("*.npz"))) > 1:
+        return path.parent
+    return path
+
+
+def import_motion(context: Any, path: str | Path, body_spec: str = "open", frame_start: int = 1,
+                  fps_mode: str = "SCENE_FROM_MOTION", ground: bool = True,
+                  with_mesh: bool = True, name: str = "") -> Any:
+    """Import a motion onto a new SMPL-named armature; returns the armature object.
+
+    AMASS files are Z-up and converted to body Y-up about the body's pelvis; the armature's
+    object transform then maps body Y-up to Blender Z-up (figure on the ground facing -Y).
+    ``fps_mode``: ``SCENE_FROM_MOTION`` sets the scene fps to the motion's; ``RESAMPLE``
+    resamples the motion to the scene's fps. The scene frame range is set to the motion.
+    """
+    from fite_core.body import load_body
+    from fite_core.lbs import pose_body
+    from fite_core.motion import load_motion
+
+    from .armature import build_body_rig, keyframe_sequence
+
+    scene = context.scene
+    body = load_body(body_spec)
+    seq = load_motion(find_frame_folder(Path(bpy.path.abspath(str(path)))))
+    if seq.betas is not None and body.shapedirs is not None:
+        body = body.with_betas(seq.betas)
+    if seq.up_axis == "z":
+        seq = seq.to_y_up(body.joints[0])
+    if fps_mode == "RESAMPLE":
+        seq = seq.resample(scene.render.fps / scene.render.fps_base)
+    else:
+        fps = float(seq.fps)
+        scene.render.fps = max(1, int(round(fps)))
+        scene.render.fps_base = scene.render.fps / fps
+    rig_name = name or Path(str(seq.source)).stem or "FITE_Body"
+    arm, _mesh = build_body_rig(body, name=rig_name, with_mesh=with_mesh)
+    keyframe_sequence(arm, seq.poses, seq.transl, frame_start=frame_start)
+    if ground:
+        lowest = float(pose_body(body, seq.poses[:1], seq.transl[:1]).vertices[0, :, 1].min())
+        arm.location.z -= lowest  # body y is Blender z
+    arm["fite_motion"] = str(seq.source)
+    scene.frame_start = frame_start
+    scene.frame_end = frame_start + seq.num_frames - 1
+    scene.frame_set(frame_start)
+    return arm
+
+
+class FITE_OT_import_motion(_Reporting, bpy.types.Operator, ImportHelper):
+    """Import an AMASS .npz or a FITE/POP folder of frames as an SMPL armature"""
+
+    bl_idname = "fite.import_motion"
+    bl_label = "SMPL Motion (.npz)"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filename_ext = ".npz"
+    filter_glob: StringProperty(default="*.npz", options={"HIDDEN"})
+    body: StringProperty(name="Body", default="open",
+                         description="'open' or an SMPL .pkl/.npz file")
+    frame_start: IntProperty(name="Start Frame", default=1)
+    fps_mode: EnumProperty(name="Frame Rate", default="SCENE_FROM_MOTION", items=[
+        ("SCENE_FROM_MOTION", "Set Scene FPS", "set the scene frame rate to the motion's"),
+        ("RESAMPLE", "Resample", "resample the motion to the scene frame rate")])
+    ground: BoolProperty(name="Stand on Ground", default=True,
+                         description="move the armature so the first frame's feet touch z=0")
+    with_mesh: BoolProperty(name="Body Mesh", default=True)
+
+    def _run(self, context):
+        arm = import_motion(context, self.filepath, self.body, self.frame_start, self.fps_mode,
+                            self.ground, self.with_mesh)
+        _settings(context).armature = arm
+        self.report({"INFO"}, f"imported {arm.name}: frames {context.scene.frame_start}.."
+                              f"{context.scene.frame_end}")
+        return {"FINISHED"}
+
+
+def menu_import(self, context):
+    self.layout.operator(FITE_OT_import_motion.bl_idname, text="SMPL motion (.npz)")
+
+
+# ---------------------------------------------------------------- avatar
+
+
+def load_avatar_onto(context: Any, run_dir: str | Path, armature: Any, mode: str = "POINTS",
+                     points: int = 0, name: str = "FITE Avatar") -> Any:
+    """Load a stage-two run and create its live avatar object on ``armature``."""
+    run_dir = str(Path(bpy.path.abspath(str(run_dir))))
+    avatar = avatar_object.load_avatar(run_dir)
+    return avatar_object.create_avatar_object(context, avatar, armature, run_dir=run_dir,
+                                              mode=mode, points=points or None, name=name)
+
+
+def _pick_armature(context: Any, name: str) -> Any:
+    if name:
+        obj = bpy.data.objects.get(name)
+        if obj is None or obj.type != "ARMATURE":
+            raise ValueError(f"{name!r} is not an armature object")
+        return obj
+    obj = _settings(context).armature or context.active_object
+    if obj is None or obj.type != "ARMATURE":
+        raise ValueError("choose a target armature (import a motion first)")
+    return obj
+
+
+class FITE_OT_load_avatar(_Reporting, bpy.types.Operator):
+    """Load a trained avatar (a stage-two run folder) onto an armature"""
+
+    bl_idname = "fite.load_avatar"
+    bl_label = "Load Avatar"
+    bl_options = {"REGISTER", "UNDO"}
+
+    directory: StringProperty(name="Run Folder", subtype="DIR_PATH")
+    armature: StringProperty(name="Armature", description="armature object name "
+                             "(default: the panel's armature or the active object)")
+    mode: EnumProperty(name="Show As", items=MODE_ITEMS, default="POINTS")
+    points: IntProperty(name="Points", default=0, min=0, description="0 = all points")
+
+    def invoke(self, context, event):
+        s = _settings(context)
+        if not self.directory and s.run_dir:
+            self.directory, self.mode, self.points = s.run_dir, s.mode, s.points
+            return self.execute(context)
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _run(self, context):
+        _require(["torch", "fite_core"])
+        if not self.directory:
+            raise ValueError("choose a run folder")
+        arm = _pick_armature(context, self.armature)
+        obj = load_avatar_onto(context, self.directory, arm, self.mode, self.points)
+        self.report({"INFO"}, f"{obj.name}: {len(obj.data.vertices)} vertices on {arm.name}")
+        return {"FINISHED"}
+
+
+# ---------------------------------------------------------------- bake
+
+
+def _active_avatar(context: Any, name: str = "") -> Any:
+    obj = bpy.data.objects.get(name) if name else context.active_object
+    if not avatar_object.is_avatar_object(obj) or (obj is not None and obj.get("fite_baked")):
+        cands = avatar_object.avatar_objects(context.scene)
+        obj = cands[0] if len(cands) == 1 and not name else None
+    if obj is None:
+        raise ValueError(f"{name or 'the active object'}: not a live FITE avatar object")
+    return obj
+
+
+class FITE_OT_bake(_Reporting, bpy.types.Operator):
+    """Bake the avatar over the scene frame range to a PC2 cache (Esc cancels)"""
+
+    bl_idname = "fite.bake"
+    bl_label = "Bake Avatar"
+    bl_options = {"REGISTER"}
+
+    object: StringProperty(name="Avatar Object")
+    directory: StringProperty(name="Folder", subtype="DIR_PATH")
+    frame_start: IntProperty(name="Start", default=-1, description="-1 = scene start")
+    frame_end: IntProperty(name="End", default=-1, description="-1 = scene end")
+    name: StringProperty(name="Name", default="")
+    ply: BoolProperty(name="PLY per Frame", default=False)
+    alembic: BoolProperty(name="Alembic", default=False)
+
+    _job = None
+    _timer = None
+
+    def _make_job(self, context):
+        from .bake import BakeJob, BakeSettings
+
+        s = _settings(context)
+        obj = _active_avatar(context, self.object)
+        scene = context.scene
+        start = self.frame_start if self.frame_start >= 0 else scene.frame_start
+        end = self.frame_end if self.frame_end >= 0 else scene.frame_end
+        settings = BakeSettings(start, end, self.directory or s.bake_dir,
+                                self.name or f"{obj.name} Baked", self.ply, self.alembic)
+        return BakeJob(context, obj, settings)
+
+    def _done(self, context, job):
+        res = job.finish()
+        self.report({"INFO"}, f"baked {res.frames} frames of {res.points} points to {res.pc2}")
+        context.window_manager.fite_last_bake = json.dumps(dataclasses.asdict(res))
+        return {"FINISHED"}
+
+    def _run(self, context):
+        job = self._make_job(context)
+        wm = context.window_manager
+        wm.progress_begin(0, job.total)
+        try:
+            while not job.step():
+                wm.progress_update(job.done)
+        finally:
+            wm.progress_end()
+        return self._done(context, job)
+
+    def invoke(self, context, event):
+        if bpy.app.background:
+            return self.execute(context)
+        try:
+            self._job = self._make_job(context)
+        except (_fite_error(), ValueError, OSError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        wm = context.window_manager
+        wm.progress_begin(0, self._job.total)
+        self._timer = wm.event_timer_add(0.001, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _stop(self, context):
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self._job.cancel()
+            self._stop(context)
+            self.report({"WARNING"}, f"bake cancelled after {self._job.done} frames")
+            return {"CANCELLED"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        try:
+            finished = self._job.step()
+        except Exception as exc:
+            self._stop(context)
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        context.window_manager.progress_update(self._job.done)
+        if not finished:
+            return {"RUNNING_MODAL"}
+        self._stop(context)
+        return self._done(context, self._job)
+
+
+# ---------------------------------------------------------------- training
+
+
+@dataclasses.dataclass
+class TrainingJob:
+    """A ``fite ... train`` subprocess and what its ``log.jsonl`` said so far."""
+
+    process: subprocess.Popen
+    run_dir: Path
+    console_log: Path
+    started: float
+    offset: int = 0
+    steps: list[int] = dataclasses.field(default_factory=list)
+    losses: list[float] = dataclasses.field(default_factory=list)
+    total: int = 0
+    done: bool = False
+
+
+def training_command(kind: str, subject: str, profile: str, out: str, template: str = ""
+                     ) -> list[str]:
+    """The ``fite`` command line of a training run, as this Python runs it."""
+    base = [sys.executable, "-m", "fite_core.cli"]
+    if kind == "TEMPLATE":
+        return base + ["template", "train", "--subject", subject, "--profile", profile,
+                       "--out", out]
+    if not template:
+        raise ValueError("stage two needs a template .npz (fite template extract)")
+    return base + ["avatar", "train", "--subjects", subject, "--template", template,
+                   "--profile", profile, "--out", out]
+
+
+def start_training(kind: str, subject: str, profile: str, out: str, template: str = ""
+                   ) -> TrainingJob:
+    """Start training as a subprocess (Blender stays responsive); poll with a timer."""
+    rt = runtime()
+    if rt.training is not None and rt.training.process.poll() is None:
+        raise ValueError("a training run is already going; cancel it first")
+    out_p = Path(bpy.path.abspath(out)).resolve()
+    cmd = training_command(kind, str(Path(bpy.path.abspath(subject))), profile, str(out_p),
+                           str(Path(bpy.path.abspath(template))) if template else "")
+    out_p.parent.mkdir(parents=True, exist_ok=True)
+    console = out_p.parent / f"{out_p.name}.console.log"
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p and os.path.isdir(p))
+    with open(console, "w", encoding="utf-8") as fh:
+        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env)
+    job = TrainingJob(proc, out_p, console, time.time())
+    rt.training = job
+    if not bpy.app.timers.is_registered(poll_training):
+        bpy.app.timers.register(poll_training, first_interval=0.5)
+    return job
+
+
+def read_log(job: TrainingJob) -> None:
+    """Read the new complete lines of the run's ``log.jsonl`` (interface 7)."""
+    path = job.run_dir / "log.jsonl"
+    if not path.exists():
+        return
+    with open(path, "rb") as fh:
+        fh.seek(job.offset)
+        chunk = fh.read()
+    end = chunk.rfind(b"\n")
+    if end < 0:
+        return
+    job.offset += end + 1
+    for line in chunk[:end].splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if rec.get("event") == "done":
+            job.done = True
+        elif "step" in rec and "loss" in rec:
+            job.steps.append(int(rec["step"]))
+            job.losses.append(float(rec["loss"]))
+            job.total = int(rec.get("total", job.total))
+
+
+def loss_curve_pixels(steps: list[int], losses: list[float], width: int = 256,
+                      height: int = 128) -> np.ndarray:
+    """A loss curve (log scale) as RGBA pixels ``[height, width, 4]``, row 0 at the top."""
+    img = np.zeros((height, width, 4), np.float32)
+    img[..., :3], img[..., 3] = 0.08, 1.0
+    img[height // 2, :, :3] = 0.15
+    vals = np.log10(np.maximum(np.asarray(losses, np.float64), 1e-12))
+    if len(vals) < 2:
+        return img
+    x = np.asarray(steps, np.float64)
+    xs = (x - x.min()) / max(x.max() - x.min(), 1e-9) * (width - 1)
+    lo, hi = vals.min(), vals.max()
+    ys = (1.0 - (vals - lo) / max(hi - lo, 1e-9)) * (height - 1)
+    px = np.arange(width)
+    yi = np.interp(px, xs, ys)
+    for c in range(width):
+        y0 = int(round(yi[c]))
+        y1 = int(round(yi[c - 1])) if c else y0
+        a, b = sorted((y0, y1))
+        img[a:b + 1, c, :3] = (0.95, 0.6, 0.15)
+    return img
+
+
+def set_image(name: str, rgba: np.ndarray) -> Any:
+    """Create or update a generated image from ``rgba [H,W,4]`` (row 0 = top)."""
+    h, w = rgba.shape[:2]
+    img = bpy.data.images.get(name)
+    if img is None or tuple(img.size) != (w, h):
+        if img is not None:
+            bpy.data.images.remove(img)
+        img = bpy.data.images.new(name, w, h, alpha=True, float_buffer=True)
+    img.pixels.foreach_set(np.ascontiguousarray(rgba[::-1], np.float32).reshape(-1))
+    img.update()
+    img.preview_ensure()
+    return img
+
+
+def poll_training() -> float | None:
+    """``bpy.app.timers`` callback: progress and loss into ``window_manager.fite_train``."""
+    job = runtime().training
+    if job is None:
+        return None
+    read_log(job)
+    status = bpy.context.window_manager.fite_train
+    status.run_dir = str(job.run_dir)
+    status.elapsed = time.time() - job.started
+    if job.steps:
+        status.step, status.total, status.loss = job.steps[-1], job.total, job.losses[-1]
+        set_image("FITE Loss", loss_curve_pixels(job.steps, job.losses))
+    rc = job.process.poll()
+    status.running = rc is None
+    if rc is None:
+        status.message = f"step {status.step}/{status.total}" if job.steps else "starting..."
+        return 1.0
+    read_log(job)
+    if rc == 0:
+        status.message = f"done: {job.run_dir}"
+    else:
+        tail = job.console_log.read_text("utf-8", "replace").strip().splitlines()[-1:] \
+            if job.console_log.exists() else []
+        status.message = f"failed (exit {rc}): {tail[0] if tail else ''}"[:200]
+    return None
+
+
+def cancel_training() -> bool:
+    job = runtime().training
+    if job is None or job.process.poll() is not None:
+        return False
+    job.process.terminate()
+    try:
+        job.process.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        job.process.kill()
+        job.process.wait()
+    return True
+
+
+class FITE_OT_train_start(_Reporting, bpy.types.Operator):
+    """Start training in a subprocess (fite template train / fite avatar train)"""
+
+    bl_idname = "fite.train_start"
+    bl_label = "Start Training"
+
+    kind: EnumProperty(name="Stage", items=[("TEMPLATE", "Template", ""),
+                                            ("AVATAR", "Avatar", ""), ("PANEL", "Panel", "")],
+                       default="PANEL")
+    subject: StringProperty(name="Subject", subtype="DIR_PATH")
+    template: StringProperty(name="Template", subtype="FILE_PATH")
+    profile: StringProperty(name="Profile", default="")
+    out: StringProperty(name="Run Folder", subtype="DIR_PATH")
+
+    def _run(self, context):
+        s = _settings(context)
+        kind = s.train_kind if self.kind == "PANEL" else self.kind
+        subject = self.subject or s.subject_dir
+        if not subject:
+            raise ValueError("choose a subject folder")
+        job = start_training(kind, subject, self.profile or s.profile, self.out or s.train_out,
+                             self.template or s.template_path)
+        status = context.window_manager.fite_train
+        status.running, status.step, status.total, status.message = True, 0, 0, "starting..."
+        status.run_dir = str(job.run_dir)
+        self.report({"INFO"}, f"training into {job.run_dir}")
+        return {"FINISHED"}
+
+
+class FITE_OT_train_cancel(bpy.types.Operator):
+    """Stop the running training subprocess (its last checkpoint stays)"""
+
+    bl_idname = "fite.train_cancel"
+    bl_label = "Cancel Training"
+
+    def execute(self, context):
+        if not cancel_training():
+            self.report({"WARNING"}, "no training is running")
+            return {"CANCELLED"}
+        poll_training()
+        context.window_manager.fite_train.message = "cancelled"
+        return {"FINISHED"}
+
+
+# ---------------------------------------------------------------- template inspection
+
+
+def _template_source(context: Any) -> tuple[Any, Any]:
+    """``(template, avatar | None)`` from the active avatar object or the panel's path."""
+    obj = context.active_object
+    live = avatar_object.live_avatar(obj) if avatar_object.is_avatar_object(obj) else None
+    if live is not None:
+        return live.avatar.template, live.avatar
+    path = _settings(context).template_path
+    if path:
+        from fite_core.template import ClothedTemplate
+
+        return ClothedTemplate.load(bpy.path.abspath(path)), None
+    raise ValueError("select a FITE avatar object or set a template file")
+
+
+def weight_colors(values: np.ndarray) -> np.ndarray:
+    """A blue-white-red ramp ``[N, 4]`` of values in [0, 1]."""
+    v = np.clip(np.asarray(values, np.float32), 0.0, 1.0)[:, None]
+    blue, white, red = (np.array(c, np.float32) for c in ((0.05, 0.15, 0.8), (1, 1, 1),
+                                                          (0.85, 0.1, 0.05)))
+    rgb = np.where(v < 0.5, blue + (white - blue) * (v * 2), white + (red - white) * (v * 2 - 1))
+    return np.concatenate([rgb, np.ones_like(v)], 1)
+
+
+def show_template(context: Any, template: Any, name: str = "FITE Template") -> Any:
+    """The canonical template mesh (Y-up body space, rotated to Z-up) with one float
+    attribute per joint weight (``w_<joint>``)."""
+    mesh = avatar_object.new_faces_mesh(name, template.mesh_vertices, template.mesh_faces)
+    w = np.asarray(template.mesh_weights, np.float32)
+    for j, (jname, _, _) in enumerate(JOINT_ITEMS):
+        attr = mesh.attributes.new(f"w_{jname}", "FLOAT", "POINT")
+        attr.data.foreach_set("value", np.ascontiguousarray(w[:, j]))
+    obj = bpy.data.objects.new(name, mesh)
+    obj.rotation_euler = Y_UP_TO_Z_UP
+    obj["fite_template"] = True
+    context.collection.objects.link(obj)
+    return obj
+
+
+def color_by_joint(obj: Any, joint: str) -> None:
+    """Colour a template object by the skinning weight of ``joint``."""
+    mesh = obj.data
+    attr = mesh.attributes.get(f"w_{joint}")
+    if attr is None:
+        raise ValueError(f"{obj.name}: no weights (make it with 'Show Template')")
+    vals = np.empty(len(mesh.vertices), np.float32)
+    attr.data.foreach_get("value", vals)
+    col = mesh.color_attributes.get("fite_weight") or mesh.color_attributes.new(
+        "fite_weight", "FLOAT_COLOR", "POINT")
+    col.data.foreach_set("color", weight_colors(vals).reshape(-1))
+    mesh.color_attributes.active_color = col
+    mesh.update()
+
+
+class FITE_OT_template_show(_Reporting, bpy.types.Operator):
+    """Show the canonical clothed template of the active avatar (or the chosen file)"""
+
+    bl_idname = "fite.template_show"
+    bl_label = "Show Template"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def _run(self, context):
+        template, _ = _template_source(context)
+        obj = show_template(context, template)
+        color_by_joint(obj, _settings(context).joint)
+        self.report({"INFO"}, f"{obj.name}: {len(obj.data.vertices)} vertices")
+        return {"FINISHED"}
+
+
+class FITE_OT_template_weights(_Reporting, bpy.types.Operator):
+    """Colour the template by the skinning weight of the chosen joint"""
+
+    bl_idname = "fite.template_weights"
+    bl_label = "Colour by Joint Weight"
+    bl_options = {"REGISTER", "UNDO"}
+
+    joint: StringProperty(name="Joint", default="")
+
+    def _run(self, context):
+        obj = context.active_object
+        if obj is None or not obj.get("fite_template"):
+            obj = next((o for o in context.scene.objects if o.get("fite_template")), None)
+        if obj is None:
+            raise ValueError("no template object; use 'Show Template' first")
+        color_by_joint(obj, self.joint or _settings(context).joint)
+        return {"FINISHED"}
+
+
+def field_slice_pixels(field: Any, template: Any, joint: int, axis: str, offset: float,
+                       res: int = 128) -> np.ndarray:
+    """A slice of a skinning field through the canonical body's centre as RGBA
+    ``[res, res, 4]``: the weight of ``joint`` (ramp), body outline in black."""
+    import torch
+
+    verts = np.asarray(template.body_vertices, np.float32)
+    lo, hi = verts.min(0), verts.max(0)
+    centre, half = (lo + hi) / 2, float((hi - lo).max()) * 0.55
+    a = {"X": 0, "Y": 1, "Z": 2}[axis]
+    u_ax, v_ax = [i for i in range(3) if i != a][0], [i for i in range(3) if i != a][1]
+    if a == 1:
+        u_ax, v_ax = 0, 2
+    g = np.linspace(-half, half, res, dtype=np.float32)
+    uu, vv = np.meshgrid(g, g[::-1])
+    pts = np.tile(centre, (res * res, 1)).astype(np.float32)
+    pts[:, u_ax] += uu.reshape(-1)
+    pts[:, v_ax] += vv.reshape(-1)
+    pts[:, a] += offset
+    with torch.no_grad():
+        w = field.query(torch.as_tensor(pts))
+    vals = np.asarray(w[..., joint].reshape(res, res).cpu().numpy(), np.float32)
+    return weight_colors(vals.reshape(-1)).reshape(res, res, 4)
+
+
+class FITE_OT_field_slice(_Reporting, bpy.types.Operator):
+    """An image of a slice of the skinning field (weight of the chosen joint)"""
+
+    bl_idname = "fite.field_slice"
+    bl_label = "Skinning Field Slice"
+
+    def _run(self, context):
+        _require(["torch", "fite_core"])
+        from fite_core.skinning import SkinningField
+
+        s = _settings(context)
+        if not s.field_path:
+            raise ValueError("choose a skinning field file")
+        template, _ = _template_source(context)
+        field = SkinningField.load(bpy.path.abspath(s.field_path))
+        j = [n for n, _, _ in JOINT_ITEMS].index(s.joint)
+        set_image("FITE Field Slice", field_slice_pixels(field, template, j, s.slice_axis,
+                                                         s.slice_offset))
+        return {"FINISHED"}
+
+
+def posmap_pixels(posmaps: np.ndarray) -> list[np.ndarray]:
+    """Four posmaps ``[4,3,H,W]`` -> four RGBA images (positions normalised to [0,1] over the
+    covered pixels; uncovered pixels black)."""
+    out = []
+    pm = np.asarray(posmaps, np.float32)
+    covered = np.abs(pm).sum(1) > 0
+    vals = pm.transpose(0, 2, 3, 1)[covered]
+    lo = vals.min(0) if len(vals) else np.zeros(3)
+    hi = vals.max(0) if len(vals) else np.ones(3)
+    for k in range(pm.shape[0]):
+        rgb = (pm[k].transpose(1, 2, 0) - lo) / np.maximum(hi - lo, 1e-9)
+        rgb[~covered[k]] = 0.0
+        out.append(np.concatenate([rgb, np.ones(rgb.shape[:2] + (1,), np.float32)], 2))
+    return out
+
+
+class FITE_OT_posmaps(_Reporting, bpy.types.Operator):
+    """Images of the current frame's four posmaps of the active avatar"""
+
+    bl_idname = "fite.posmaps"
+    bl_label = "Current Posmaps"
+
+    def _run(self, context):
+        obj = _active_avatar(context)
+        live = avatar_object.live_avatar(obj)
+        arm = avatar_object.armature_of(obj)
+        if live is None or arm is None:
+            raise ValueError(f"{obj.name}: its avatar or armature is not available")
+        pose, _ = avatar_object.current_pose(arm)
+        for k, img in enumerate(posmap_pixels(live.avatar.posmaps(pose))):
+            set_image(f"FITE Posmap {k}", img)
+        return {"FINISHED"}
+
+
+def pca_colors(features: np.ndarray) -> np.ndarray:
+    """First three principal components of ``features [N, C]`` as RGBA ``[N, 4]`` in [0,1]."""
+    f = np.asarray(features, np.float64)
+    f = f - f.mean(0)
+    _, _, vt = np.linalg.svd(f, full_matrices=False)
+    proj = f @ vt[:3].T
+    if proj.shape[1] < 3:
+        proj = np.pad(proj, ((0, 0), (0, 3 - proj.shape[1])))
+    lo, hi = np.percentile(proj, 2, 0), np.percentile(proj, 98, 0)
+    rgb = np.clip((proj - lo) / np.maximum(hi - lo, 1e-12), 0, 1)
+    return np.concatenate([rgb, np.ones((len(rgb), 1))], 1).astype(np.float32)
+
+
+class FITE_OT_features_pca(_Reporting, bpy.types.Operator):
+    """The avatar's geometric features as PCA colours on its canonical points"""
+
+    bl_idname = "fite.features_pca"
+    bl_label = "Features as PCA Colours"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def _run(self, context):
+        obj = _active_avatar(context)
+        live = avatar_object.live_avatar(obj)
+        av = live.avatar if live else None
+        feats = getattr(av, "features", None)
+        state = getattr(av, "state", None)
+        if feats is None or state is None:
+            raise ValueError("this avatar exposes no geometric features")
+        f = feats[av.subject_index]
+        f = f.detach().cpu().numpy() if hasattr(f, "detach") else np.asarray(f)
+        mesh = avatar_object.new_points_mesh("FITE Features", state.points_np, None)
+        col = mesh.color_attributes.new("fite_pca", "FLOAT_COLOR", "POINT")
+        col.data.foreach_set("color", pca_colors(f).reshape(-1))
+        pobj = bpy.data.objects.new("FITE Features", mesh)
+        pobj.rotation_euler = Y_UP_TO_Z_UP
+        context.collection.objects.link(pobj)
+        avatar_object.add_points_modifier(pobj)
+        return {"FINISHED"}
+
+
+CLASSES = (
+    FiteSceneSettings, FiteTrainingStatus, FITE_OT_import_motion, FITE_OT_load_avatar,
+    FITE_OT_bake, FITE_OT_train_start, FITE_OT_train_cancel, FITE_OT_template_show,
+    FITE_OT_template_weights, FITE_OT_field_slice, FITE_OT_posmaps, FITE_OT_features_pca,
+)
+
+
+def register() -> None:
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.fite = PointerProperty(type=FiteSceneSettings)
+    bpy.types.WindowManager.fite_train = PointerProperty(type=FiteTrainingStatus)
+    bpy.types.WindowManager.fite_last_bake = StringProperty(default="")
+    bpy.types.TOPBAR_MT_file_import.append(menu_import)
+
+
+def unregister() -> None:
+    cancel_training()
+    if bpy.app.timers.is_registered(poll_training):
+        bpy.app.timers.unregister(poll_training)
+    runtime().training = None
+    bpy.types.TOPBAR_MT_file_import.remove(menu_import)
+    del bpy.types.WindowManager.fite_last_bake
+    del bpy.types.WindowManager.fite_train
+    del bpy.types.Scene.fite
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

@@ -1,0 +1,145 @@
+"""``fite avatar``: train the stage-two point avatar, evaluate it, fit novel scans, bench."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from fite_core.cli.common import print_json
+from fite_core.errors import FiteError
+
+
+def _paths(text: str) -> list[Path]:
+    return [Path(p) for p in text.split(",") if p]
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("avatar", help="stage two: the point avatar (train, eval, fit-scan, "
+                                           "bench)")
+    asub = parser.add_subparsers(dest="avatar_command", metavar="SUBCOMMAND")
+    asub.required = True
+
+    tr = asub.add_parser(
+        "train", help="train a (multi-subject) point avatar into a run folder",
+        description="Train FITE's stage two on subject folders (DIR/train/*.npz) with their "
+                    "clothed templates. Resumes when --out already holds a checkpoint of the "
+                    "same configuration. Writes config.toml, checkpoint.pt, log.jsonl.")
+    tr.add_argument("--subjects", required=True, help="subject folder(s), comma-separated")
+    tr.add_argument("--template", required=True,
+                    help="template .npz per subject (comma-separated) or one for all")
+    tr.add_argument("--profile", default="cpu", choices=("paper", "cpu", "tiny"))
+    tr.add_argument("--out", required=True, type=Path, help="run folder")
+    tr.add_argument("--steps", type=int, default=None, help="total optimisation steps")
+    tr.add_argument("--points", type=int, default=None,
+                    help="template points per subject (0 = all; default from the profile)")
+    tr.add_argument("--seed", type=int, default=None)
+    tr.add_argument("--fresh", action="store_true", help="do not resume; start over")
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
+    tr.add_argument("--json", action="store_true", help="print the final log record as JSON")
+    tr.set_defaults(func=cmd_train)
+
+    ev = asub.add_parser(
+        "eval", help="point metrics of the avatar vs the LBS-posed template on a split",
+        description="d_cham (normalised by the scan's bbox diagonal; also x1e5) and S_cos of "
+                    "FITE's points and of the LBS-posed template points alone, averaged over "
+                    "the split's frames.")
+    ev.add_argument("run", type=Path)
+    ev.add_argument("--subject", required=True, type=Path, help="subject folder")
+    ev.add_argument("--split", default="test", choices=("train", "test"))
+    ev.add_argument("--which", default="0", help="subject of the run (index or name)")
+    ev.add_argument("--max-frames", type=int, default=None)
+    ev.add_argument("--json", action="store_true")
+    ev.set_defaults(func=cmd_eval)
+
+    fs = asub.add_parser(
+        "fit-scan", help="animate novel scans with a trained model (paper A.6)",
+        description="Initialise the geometric features of a new template from a trained "
+                    "(multi-subject) model (kNN k=16, inverse distance, averaged over "
+                    "subjects), optimise only the features against the new scans "
+                    "(SCANS/train/*.npz); the result animates like any run.")
+    fs.add_argument("--avatar", required=True, type=Path, help="trained run folder")
+    fs.add_argument("--scans", required=True, type=Path, help="subject folder of the new scans")
+    fs.add_argument("--template", type=Path, default=None,
+                    help="template of the new scans (default: the run's first)")
+    fs.add_argument("--out", required=True, type=Path)
+    fs.add_argument("--steps", type=int, default=None)
+    fs.add_argument("--quiet", action="store_true")
+    fs.add_argument("--json", action="store_true")
+    fs.set_defaults(func=cmd_fit_scan)
+
+    be = asub.add_parser(
+        "bench", help="inference speed per frame, decoder efficiency, posmap gather speed-up",
+        description="One JSON line per profile and point count: per-frame inference time, "
+                    "decoder FLOP/s and its fraction of the dense float32 matmul rate "
+                    "measured in the same run, posmap by gather vs rasterising again, peak "
+                    "memory.")
+    be.add_argument("--profiles", default="cpu,paper")
+    be.add_argument("--points", default="50000,10000")
+    be.add_argument("--frames", type=int, default=2)
+    be.add_argument("--json", action="store_true")
+    be.set_defaults(func=cmd_bench)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from fite_core.avatar import profile_config
+    from fite_core.avatar_train import train_avatar
+
+    over = {}
+    if args.steps is not None:
+        if args.steps < 1:
+            raise FiteError("steps must be positive", field="--steps", expected=">= 1",
+                            found=str(args.steps))
+        over["steps"] = args.steps
+    if args.points is not None:
+        over["num_points"] = args.points
+    if args.seed is not None:
+        over["seed"] = args.seed
+    cfg = profile_config(args.profile, **over)
+    rec = train_avatar(_paths(args.subjects), _paths(args.template), args.out, cfg,
+                       resume=not args.fresh, progress=not args.quiet)
+    if args.json:
+        print_json({"run": str(args.out), "config": dataclasses.asdict(cfg), **rec})
+    else:
+        print(f"avatar run {args.out}: step {rec.get('step')}/{rec.get('total')}, "
+              f"loss {rec.get('loss')}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from fite_core.avatar_train import evaluate_avatar
+
+    which: int | str = int(args.which) if args.which.isdigit() else args.which
+    rep = evaluate_avatar(args.run, args.subject, args.split, subject=which,
+                          max_frames=args.max_frames)
+    if args.json:
+        print_json(rep)
+    else:
+        f, b = rep["fite"], rep["lbs_template"]
+        print(f"{rep['subject']} {rep['split']} ({rep['frames']} frames): FITE d_cham x1e5 "
+              f"{f['d_cham_x1e5']:.3f} S_cos {f['s_cos']:.4f}; LBS template d_cham x1e5 "
+              f"{b['d_cham_x1e5']:.3f} S_cos {b['s_cos']:.4f}; reduction "
+              f"{100 * rep['d_cham_reduction']:.1f}%")
+    return 0
+
+
+def cmd_fit_scan(args: argparse.Namespace) -> int:
+    from fite_core.avatar_train import fit_scan
+
+    rec = fit_scan(args.avatar, args.scans, args.out, args.template, args.steps,
+                   progress=not args.quiet)
+    if args.json:
+        print_json({"run": str(args.out), **rec})
+    else:
+        print(f"fitted run {args.out}: step {rec.get('step')}, loss {rec.get('loss')}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from fite_core.avatar import bench_avatar
+
+    profiles = tuple(p for p in args.profiles.split(",") if p)
+    counts = tuple(int(p) for p in args.points.split(",") if p)
+    for row in bench_avatar(profiles, counts, frames=args.frames):
+        print_json(row)
+    return 0

@@ -1,0 +1,107 @@
+"""``fite body info`` and ``fite pose``: inspect a body model, pose it through a motion."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from fite_core.cli.common import print_json, progress
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    body = sub.add_parser("body", help="inspect body models")
+    body_sub = body.add_subparsers(dest="body_command", metavar="SUBCOMMAND")
+    body_sub.required = True
+    info = body_sub.add_parser("info", help="joints, vertices, faces, height, weight sanity")
+    info.add_argument("--body", default="open", help="'open' or a body .npz / SMPL .pkl")
+    info.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    info.set_defaults(func=body_info)
+
+    pose = sub.add_parser("pose", help="pose a body through a motion, one PLY per frame")
+    pose.add_argument("--body", default="open", help="'open' or a body .npz / SMPL .pkl")
+    pose.add_argument("--motion", required=True,
+                      help="AMASS .npz, folder of frame .npz, or a built-in name")
+    pose.add_argument("--frames", type=int, default=None,
+                      help="built-in: length (default 120); file: keep the first N frames")
+    pose.add_argument("--fps", type=float, default=None,
+                      help="resample to this rate (built-ins are generated at it)")
+    pose.add_argument("--seed", type=int, default=0, help="seed of the 'random' motion")
+    pose.add_argument("--out", required=True, help="output folder for frame_XXXX.ply")
+    pose.add_argument("--batch", type=int, default=16, help="frames posed per batch")
+    pose.add_argument("--json", action="store_true", help="print a JSON summary")
+    pose.add_argument("--quiet", action="store_true", help="no progress bar")
+    pose.set_defaults(func=pose_cmd)
+
+
+def body_summary(body: object) -> dict:
+    """The facts ``fite body info`` prints for a :class:`~fite_core.body.BodyModel`."""
+    b = body  # typed loosely to keep the import lazy
+    return {
+        "name": b.name, "joints": int(b.joints.shape[0]), "vertices": b.num_vertices,
+        "faces": int(b.faces.shape[0]), "height": round(b.height(), 6),
+        "max_weight_row_error": b.weight_row_error(), "fingerprint": b.fingerprint(),
+        "shape_blend_shapes": 0 if b.shapedirs is None else int(b.shapedirs.shape[2]),
+        "pose_correctives": b.posedirs is not None,
+    }
+
+
+def body_info(args: argparse.Namespace) -> int:
+    from fite_core.body import load_body
+
+    info = body_summary(load_body(args.body))
+    if args.json:
+        print_json(info)
+    else:
+        for k, v in info.items():
+            print(f"{k}: {v}")
+    return 0
+
+
+def pose_cmd(args: argparse.Namespace) -> int:
+    import torch
+
+    from fite_core.body import load_body
+    from fite_core.errors import FiteError
+    from fite_core.lbs import pose_body
+    from fite_core.motion import load_motion
+    from fite_core.plyio import write_ply
+
+    if args.frames is not None and args.frames < 1:
+        raise FiteError("bad frame count", field="--frames", expected=">= 1",
+                        found=str(args.frames))
+    if args.batch < 1:
+        raise FiteError("bad batch size", field="--batch", expected=">= 1",
+                        found=str(args.batch))
+    body = load_body(args.body)
+    seq = load_motion(args.motion, fps=args.fps, frames=args.frames, seed=args.seed)
+    if seq.betas is not None and body.shapedirs is not None:
+        body = body.with_betas(seq.betas)
+    seq = seq.to_y_up(body.joints[0])
+    if args.fps is not None and abs(seq.fps - args.fps) > 1e-9:
+        seq = seq.resample(args.fps)
+    if args.frames is not None and seq.num_frames > args.frames:
+        seq = seq.slice(0, args.frames)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    with torch.no_grad():
+        verts = np.zeros((0, body.num_vertices, 3), np.float32)
+        for k in progress(range(seq.num_frames), desc="posing", total=seq.num_frames,
+                          quiet=args.quiet):
+            if k % args.batch == 0:
+                stop = min(k + args.batch, seq.num_frames)
+                verts = pose_body(body, seq.poses[k:stop], seq.transl[k:stop]).vertices.numpy()
+            path = out / f"frame_{k:04d}.ply"
+            write_ply(path, verts[k % args.batch], body.faces)
+            files.append(path)
+    summary = {"frames": seq.num_frames, "fps": seq.fps, "body": body.name,
+               "vertices": body.num_vertices, "out": str(out),
+               "first": str(files[0]), "last": str(files[-1]),
+               "transl_range": np.round(seq.transl.max(0) - seq.transl.min(0), 4).tolist()}
+    if args.json:
+        print_json(summary)
+    else:
+        print(f"wrote {len(files)} PLY frames to {out}")
+    return 0

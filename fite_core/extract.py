@@ -1,0 +1,516 @@
+"""From a trained implicit template to the clothed template package (DESIGN.md section 7).
+
+Multi-resolution marching cubes of the canonical occupancy: the network is evaluated on a
+coarse grid, then only in cells near the 0.5 level at each finer level (other values are
+interpolated); a low-resolution mesh (the template mesh, weights from the field) and a
+high-resolution one (where the n template points are farthest-point sampled) are kept, each
+reduced to its largest connected component.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy import sparse
+from scipy.sparse import csgraph
+
+from fite_core.body import BodyModel
+from fite_core.errors import FiteError
+from fite_core.implicit import OccupancyNetwork, WeightField, pose_condition
+from fite_core.lbs import canonical_pose
+from fite_core.template import (
+    ClothedTemplate,
+    body_in_canonical_pose,
+    face_normals,
+    sample_mesh_surface,
+)
+
+
+@dataclasses.dataclass
+class GridLevel:
+    """One level of :func:`multires_grid`: ``values [R+1, R+1, R+1]`` (logits; > 0 inside),
+    ``bmin [3]``, ``cell`` size (metres), ``evaluated`` network evaluations at this level."""
+
+    values: np.ndarray
+    bmin: np.ndarray
+    cell: float
+    evaluated: int
+
+
+def multires_grid(fn: Callable[[torch.Tensor], torch.Tensor], bmin: np.ndarray,
+                  bmax: np.ndarray, coarse_res: int, levels: int, level: float = 0.0,
+                  chunk: int = 65536) -> list[GridLevel]:
+    """Evaluate ``fn(points [M,3]) -> values [M]`` on a cube grid, refining near ``level``.
+
+    The cube spans the largest extent of ``[bmin, bmax]``; level 0 has ``coarse_res`` cells per
+    axis, each further level twice as many. At a finer level, values are the trilinear
+    upsampling of the coarser ones, replaced by exact evaluations at the corners of every cell
+    whose coarse cell (dilated by one) straddles ``level``.
+
+    Returns: the ``levels + 1`` grids, coarse first.
+    """
+    bmin = np.asarray(bmin, np.float64)
+    side = float((np.asarray(bmax, np.float64) - bmin).max())
+    res = int(coarse_res)
+
+    def coords(idx: np.ndarray, r: int) -> torch.Tensor:
+        return torch.as_tensor(bmin + idx * (side / r), dtype=torch.float32)
+
+    def evaluate(pts: torch.Tensor) -> np.ndarray:
+        out = [fn(pts[s:s + chunk]).detach().cpu().numpy() for s in range(0, len(pts), chunk)]
+        return np.concatenate(out) if out else np.zeros(0, np.float32)
+
+    axis = np.arange(res + 1)
+    idx = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    vals = evaluate(coords(idx, res)).reshape(res + 1, res + 1, res + 1)
+    out = [GridLevel(vals, bmin, side / res, int(idx.shape[0]))]
+    for _ in range(levels):
+        above = vals > level
+        cmin = np.ones((res, res, res), bool)
+        cmax = np.zeros((res, res, res), bool)
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    a = above[dx:dx + res, dy:dy + res, dz:dz + res]
+                    cmin &= a
+                    cmax |= a
+        cross = cmax & ~cmin
+        cross = _dilate(cross)
+        fine = F.interpolate(torch.as_tensor(vals, dtype=torch.float32)[None, None],
+                             size=(2 * res + 1,) * 3, mode="trilinear",
+                             align_corners=True)[0, 0].numpy()
+        # corners of the fine cells inside refined coarse cells
+        mark = np.zeros((2 * res + 1,) * 3, bool)
+        ci = np.nonzero(cross)
+        for dx in (0, 1, 2):
+            for dy in (0, 1, 2):
+                for dz in (0, 1, 2):
+                    mark[2 * ci[0] + dx, 2 * ci[1] + dy, 2 * ci[2] + dz] = True
+        res *= 2
+        pidx = np.stack(np.nonzero(mark), -1)
+        if len(pidx):
+            fine[mark] = evaluate(coords(pidx, res))
+        vals = fine
+        out.append(GridLevel(vals, bmin, side / res, int(len(pidx))))
+    return out
+
+
+def _dilate(mask: np.ndarray) -> np.ndarray:
+    """A 3x3x3 box dilation of a boolean volume, axis by axis."""
+    m = mask.copy()
+    for ax in range(3):
+        m2 = m.copy()
+        sl_lo = [slice(None)] * 3
+        sl_hi = [slice(None)] * 3
+        sl_lo[ax], sl_hi[ax] = slice(1, None), slice(None, -1)
+        m2[tuple(sl_lo)] |= m[tuple(sl_hi)]
+        m2[tuple(sl_hi)] |= m[tuple(sl_lo)]
+        m = m2
+    return m
+
+
+def grid_mesh(grid: GridLevel, level: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes (scikit-image) of a grid at ``level``, padded with an outside layer so
+    the surface is closed; faces oriented outward (positive volume).
+
+    Returns ``(vertices [V,3] float32 metres, faces [F,3] int64)``.
+    """
+    from skimage import measure
+
+    vals = grid.values
+    pad_val = min(float(vals.min()), level) - 1.0
+    padded = np.pad(vals, 1, mode="constant", constant_values=pad_val)
+    if not (padded > level).any():
+        raise FiteError("the occupancy is empty: no point above the 0.5 level",
+                        field="occupancy", expected="an inside region", found="none")
+    v, f, _, _ = measure.marching_cubes(padded, level=level, spacing=(grid.cell,) * 3)
+    v = v - grid.cell + grid.bmin
+    f = f.astype(np.int64)
+    if signed_volume(v, f) < 0:
+        f = f[:, ::-1].copy()
+    return v.astype(np.float32), f
+
+
+def signed_volume(v: np.ndarray, f: np.ndarray) -> float:
+    """Volume enclosed by a triangle mesh (positive when faces are oriented outward)."""
+    t = v[f].astype(np.float64)
+    return float(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6.0)
+
+
+def mesh_components(f: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
+    """Connected components of a mesh over shared vertices: ``(count, label per vertex [V])``."""
+    if len(f) == 0:
+        return 0, np.zeros(n_vertices, np.int64)
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    adj = sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_vertices,) * 2)
+    n, labels = csgraph.connected_components(adj, directed=False)
+    used = np.unique(f)
+    return int(len(np.unique(labels[used]))), labels
+
+
+def largest_component(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The component with most faces (unused vertices dropped, faces re-indexed)."""
+    _, labels = mesh_components(f, len(v))
+    flab = labels[f[:, 0]]
+    best = np.bincount(flab).argmax()
+    f = f[flab == best]
+    used = np.unique(f)
+    remap = -np.ones(len(v), np.int64)
+    remap[used] = np.arange(len(used))
+    return v[used], remap[f]
+
+
+def is_watertight(f: np.ndarray) -> bool:
+    """Every edge shared by exactly two faces, with opposite orientations."""
+    if len(f) == 0:
+        return False
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    key = e[:, 0] * (int(e.max()) + 1) + e[:, 1]
+    rkey = e[:, 1] * (int(e.max()) + 1) + e[:, 0]
+    uniq, counts = np.unique(key, return_counts=True)
+    if (counts != 1).any():
+        return False
+    return bool(np.isin(rkey, uniq).all())
+
+
+def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals ``[V, 3]``."""
+    t = v[f].astype(np.float64)
+    fn = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    vn = np.zeros((len(v), 3))
+    for k in range(3):
+        np.add.at(vn, f[:, k], fn)
+    return (vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- sampling
+
+
+def farthest_point_sampling(points: torch.Tensor, n: int, start: int = 0) -> torch.Tensor:
+    """Exact farthest-point sampling: indices ``[n]`` into ``points [M, 3]``.
+
+    The running min-distance is updated in place; one O(M) pass per pick.
+    """
+    m = points.shape[0]
+    if n >= m:
+        return torch.arange(m)
+    pts = points.to(torch.float32)
+    out = torch.empty(n, dtype=torch.long)
+    dist = torch.full((m,), float("inf"))
+    cur = int(start)
+    buf = torch.empty(m)
+    for i in range(n):
+        out[i] = cur
+        torch.sum((pts - pts[cur]) ** 2, 1, out=buf)
+        torch.minimum(dist, buf, out=dist)
+        cur = int(torch.argmax(dist))
+    return out
+
+
+def blocked_fps(points: torch.Tensor, n: int, blocks: int = 64, seed: int = 0,
+                neighbours: int = 8) -> torch.Tensor:
+    """Farthest-point sampling run in ``blocks`` spatial blocks at once (vectorised).
+
+    Points are split into blocks of equal count along a recursive median split (k-d order);
+    each block gets its share of ``n`` picks (proportional to its count) and runs FPS, all
+    blocks in lockstep, so the Python loop has about ``n / blocks`` iterations. A block's
+    distances are also updated by the picks of its ``neighbours`` nearest blocks, so picks on
+    either side of a border keep apart. Measured (1 thread, 4x candidates on the open body):
+    uniformity CV 0.147 at n=5000 (exact FPS 0.129, random 0.52) in 0.8 s (exact 1.7 s);
+    n=50000 in 7.8 s, CV 0.158 (exact FPS: about 160 s by its O(n m) cost).
+
+    Returns indices ``[n]``.
+    """
+    m = points.shape[0]
+    if n >= m:
+        return torch.arange(m)
+    pts = points.to(torch.float32)
+    order = _kd_order(pts, blocks)
+    per = int(np.ceil(m / blocks))
+    pad = per * blocks - m
+    idx = torch.cat([order, order[:pad]]) if pad else order
+    grid = pts[idx].reshape(blocks, per, 3)
+    quota = torch.full((blocks,), n // blocks, dtype=torch.long)
+    quota[: n - int(quota.sum())] += 1
+    steps = int(quota.max())
+    g = torch.Generator().manual_seed(seed)
+    cur = torch.randint(per, (blocks,), generator=g)
+    dist = torch.full((blocks, per), float("inf"))
+    picks = torch.empty(blocks, steps, dtype=torch.long)
+    ar = torch.arange(blocks)
+    # each block also sees the picks of its nearest blocks (by centroid): fewer close pairs
+    # across block borders
+    cen = grid.mean(1)
+    k = min(blocks, neighbours + 1)
+    nb = torch.cdist(cen, cen).topk(k, largest=False).indices  # [blocks,k], self first
+    for i in range(steps):
+        picks[:, i] = cur
+        c = grid[ar, cur]  # [blocks,3]
+        d = ((grid[:, :, None, :] - c[nb][:, None, :, :]) ** 2).sum(-1).min(-1).values
+        torch.minimum(dist, d, out=dist)
+        cur = dist.argmax(1)
+    keep = torch.arange(steps)[None] < quota[:, None]
+    local = picks[keep]
+    block = ar[:, None].expand(-1, steps)[keep]
+    return idx.reshape(blocks, per)[block, local]
+
+
+def _kd_order(pts: torch.Tensor, blocks: int) -> torch.Tensor:
+    """A permutation of ``pts`` whose consecutive equal chunks are compact spatial blocks."""
+    groups = [torch.arange(pts.shape[0])]
+    while len(groups) < blocks:
+        nxt = []
+        for gi in groups:
+            p = pts[gi]
+            ax = int((p.max(0).values - p.min(0).values).argmax())
+            o = torch.argsort(p[:, ax])
+            half = len(gi) // 2
+            nxt += [gi[o[:half]], gi[o[half:]]]
+        groups = nxt
+    return torch.cat(groups)
+
+
+def sample_template_points(v: np.ndarray, f: np.ndarray, n: int, oversample: int = 4,
+                           seed: int = 0, method: str = "blocked"
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` evenly spread points on a mesh with their normals.
+
+    ``oversample * n`` area-uniform random candidates, then farthest-point sampling
+    (``method`` "exact" or "blocked"); normals interpolated from vertex normals.
+
+    Returns ``(points [n,3], normals [n,3])`` float32.
+    """
+    cand, fidx, bary = sample_mesh_surface(v, f, max(n, oversample * n), seed)
+    vn = vertex_normals(v, f)
+    nrm = (vn[f[fidx]] * bary[:, :, None]).sum(1)
+    bad = np.linalg.norm(nrm, axis=1) < 1e-6
+    if bad.any():
+        nrm[bad] = face_normals(v, f)[fidx[bad]]
+    nrm = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+    ct = torch.as_tensor(cand)
+    if method == "exact":
+        sel = farthest_point_sampling(ct, n)
+    elif method == "blocked":
+        sel = blocked_fps(ct, n, blocks=max(1, min(256, n // 200)), seed=seed)
+    else:
+        raise FiteError("unknown sampling method", field="method", expected="exact or blocked",
+                        found=repr(method))
+    sel = sel.numpy()
+    return cand[sel].astype(np.float32), nrm[sel].astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- template
+
+
+@dataclasses.dataclass
+class ExtractConfig:
+    """Extraction settings: ``coarse_res`` cells on the first grid, ``low_res`` (template mesh)
+    and ``high_res`` (point sampling) final resolutions (powers of two times ``coarse_res``),
+    ``margin`` metres around the canonical body, ``n_points``, ``cond_mode`` ("mean" of the
+    training poses' conditions or "canonical" pose condition)."""
+
+    coarse_res: int = 32
+    low_res: int = 128
+    high_res: int = 256
+    margin: float = 0.3
+    n_points: int = 50000
+    oversample: int = 4
+    cond_mode: str = "mean"
+    fps_method: str = "blocked"
+    seed: int = 0
+
+
+def extraction_condition(mode: str, train_poses: np.ndarray | None) -> torch.Tensor:
+    """The pose condition ``[69]`` used at extraction: the mean of the training frames'
+    conditions (``mean``) or the canonical pose's own (``canonical``)."""
+    if mode == "canonical" or train_poses is None or len(train_poses) == 0:
+        if mode not in ("canonical", "mean"):
+            raise FiteError("unknown condition mode", field="cond_mode",
+                            expected="mean or canonical", found=repr(mode))
+        return pose_condition(canonical_pose())
+    if mode != "mean":
+        raise FiteError("unknown condition mode", field="cond_mode",
+                        expected="mean or canonical", found=repr(mode))
+    return pose_condition(np.asarray(train_poses, np.float32)).mean(0)
+
+
+def _levels(cfg: ExtractConfig) -> tuple[int, int]:
+    def lv(r: int) -> int:
+        k = int(round(np.log2(r / cfg.coarse_res)))
+        if k < 0 or cfg.coarse_res * 2 ** k != r:
+            raise FiteError("resolution is not coarse_res times a power of two",
+                            field="low_res/high_res", expected=f"{cfg.coarse_res} * 2^k",
+                            found=str(r))
+        return k
+
+    return lv(cfg.low_res), lv(cfg.high_res)
+
+
+def extract_template(net: OccupancyNetwork, field: WeightField, body: BodyModel,
+                     cfg: ExtractConfig, train_poses: np.ndarray | None = None,
+                     meta: dict[str, Any] | None = None) -> tuple[ClothedTemplate, dict]:
+    """Extract the clothed template of a trained network.
+
+    Returns ``(template, stats)`` with stats: counts of network evaluations per level
+    (against the dense grid's), timings, component counts before the largest is kept.
+    """
+    t0 = time.perf_counter()
+    low_lv, high_lv = _levels(cfg)
+    dev = next(net.parameters()).device
+    cond = extraction_condition(cfg.cond_mode, train_poses).to(dev)
+    with torch.no_grad():
+        emb = net.embed(cond)
+
+    def fn(p: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return net(p.to(dev), cond_emb=emb)
+
+    canon = body_in_canonical_pose(body)
+    lo, hi = canon.min(0) - cfg.margin, canon.max(0) + cfg.margin
+    center = (lo + hi) / 2.0
+    side = float((hi - lo).max())
+    bmin = center - side / 2.0
+    grids = multires_grid(fn, bmin, bmin + side, cfg.coarse_res, max(low_lv, high_lv))
+    t_grid = time.perf_counter() - t0
+    stats: dict[str, Any] = {"evaluated": [g.evaluated for g in grids],
+                             "dense": [(cfg.coarse_res * 2 ** k + 1) ** 3
+                                       for k in range(len(grids))],
+                             "grid_s": t_grid, "cond_mode": cfg.cond_mode}
+    meshes = {}
+    for name, lv in (("low", low_lv), ("high", high_lv)):
+        v, f = grid_mesh(grids[lv])
+        ncomp, _ = mesh_components(f, len(v))
+        v, f = largest_component(v, f)
+        stats[f"{name}_components_before"] = ncomp
+        edge = grids[lv].values
+        stats[f"{name}_touches_border"] = bool(
+            (edge[0] > 0).any() or (edge[-1] > 0).any() or (edge[:, 0] > 0).any()
+            or (edge[:, -1] > 0).any() or (edge[:, :, 0] > 0).any()
+            or (edge[:, :, -1] > 0).any())
+        meshes[name] = (v, f)
+    mv, mf = meshes["low"]
+    hv, hf = meshes["high"]
+    t1 = time.perf_counter()
+    pts, nrm = sample_template_points(hv, hf, cfg.n_points, cfg.oversample, cfg.seed,
+                                      cfg.fps_method)
+    stats["fps_s"] = time.perf_counter() - t1
+    with torch.no_grad():
+        mw = field.query(torch.as_tensor(mv).to(dev)).cpu().numpy()
+        pw = field.query(torch.as_tensor(pts).to(dev)).cpu().numpy()
+    info = dict(meta or {})
+    info.update({"source": "implicit template", "cond_mode": cfg.cond_mode,
+                 "low_res": cfg.low_res, "high_res": cfg.high_res,
+                 "high_vertices": int(len(hv)), "high_faces": int(len(hf))})
+    tpl = ClothedTemplate(
+        mesh_vertices=mv.astype(np.float32), mesh_faces=mf.astype(np.int64),
+        mesh_weights=mw.astype(np.float32), points=pts, normals=nrm,
+        point_weights=pw.astype(np.float32), body_vertices=canon.astype(np.float32),
+        body_faces=body.faces.copy(), body_joints=body.joints.copy(),
+        parents=body.parents.copy(), canonical_pose=canonical_pose().numpy(),
+        body_id=body.fingerprint(), field_id=str(getattr(field, "field_id", "")), meta=info)
+    stats["total_s"] = time.perf_counter() - t0
+    return tpl, stats
+
+
+def template_info(tpl: ClothedTemplate) -> dict[str, Any]:
+    """Summary of a template: mesh counts, components, watertightness, points, bbox."""
+    ncomp, _ = mesh_components(tpl.mesh_faces, len(tpl.mesh_vertices))
+    return {"vertices": int(len(tpl.mesh_vertices)), "faces": int(len(tpl.mesh_faces)),
+            "components": ncomp, "watertight": is_watertight(tpl.mesh_faces),
+            "points": tpl.num_points,
+            "bbox_min": tpl.mesh_vertices.min(0).tolist(),
+            "bbox_max": tpl.mesh_vertices.max(0).tolist(),
+            "volume": signed_volume(tpl.mesh_vertices, tpl.mesh_faces),
+            "body_id": tpl.body_id, "field_id": tpl.field_id}
+
+
+def extract_run(run_dir: str | Path, out: str | Path, n_points: int | None = None,
+                field: WeightField | None = None, cond_mode: str | None = None
+                ) -> tuple[ClothedTemplate, dict]:
+    """Extract ``RUN``'s template into ``out`` (a ``ClothedTemplate`` .npz + .toml)."""
+    from fite_core.implicit_train import load_or_build_field, load_trained_network
+    from fite_core.scans import open_subject
+
+    run = Path(run_dir)
+    net, cfg, ckpt = load_trained_network(run)
+    sub_file = run / "subject.txt"
+    if not sub_file.exists():
+        raise FiteError("the run folder does not say its subject", path=sub_file)
+    subject = open_subject(sub_file.read_text("utf-8").strip())
+    body = subject.load_body()
+    if field is None:
+        field, _ = load_or_build_field(body, run, None, progress=False)
+    poses = np.stack([subject.load_frame(p).pose for p in subject.frame_paths("train")]) \
+        if subject.frame_paths("train") else None
+    ecfg = ExtractConfig(coarse_res=cfg.coarse_res, low_res=cfg.low_res, high_res=cfg.high_res,
+                         n_points=int(n_points or cfg.n_points),
+                         cond_mode=cond_mode or cfg.cond_mode, seed=cfg.seed)
+    tpl, stats = extract_template(net, field, body, ecfg, poses,
+                                  meta={"run": str(run.resolve()), "step": int(ckpt["step"]),
+                                        "profile": cfg.profile})
+    tpl.save(out)
+    return tpl, stats
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def pose_canonical_points(body: BodyModel, points: np.ndarray, normals: np.ndarray,
+                          weights: np.ndarray, pose: np.ndarray, transl: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """LBS of canonical points ``[N,3]`` (normals ``[N,3]``, weights ``[N,24]``) to one frame's
+    ``pose [72]`` + ``transl [3]``. Returns posed ``(points [N,3], normals [N,3])``."""
+    from fite_core.implicit import canonical_to_posed_transforms
+    from fite_core.lbs import blend_transforms
+
+    tfs = canonical_to_posed_transforms(body, pose)
+    t = blend_transforms(torch.as_tensor(weights, dtype=torch.float32), tfs)[0]
+    p = torch.as_tensor(points, dtype=torch.float32)
+    out = (t[:, :3, :3] @ p[..., None])[..., 0] + t[:, :3, 3] + torch.as_tensor(transl)
+    n = (t[:, :3, :3] @ torch.as_tensor(normals, dtype=torch.float32)[..., None])[..., 0]
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return out.numpy(), n.numpy()
+
+
+def evaluate_template(tpl: ClothedTemplate, subject: Any, split: str = "test",
+                      max_frames: int = 0, n_body_points: int | None = None) -> dict[str, Any]:
+    """d_cham of the LBS-posed template points and of the posed minimal body against each
+    frame's scan points (``fite_core.metrics.point_metrics``), averaged over frames."""
+    from fite_core.implicit_train import _select_frames
+    from fite_core.metrics import point_metrics
+    from fite_core.template import template_from_body
+
+    body = subject.load_body()
+    if tpl.body_id and tpl.body_id != body.fingerprint():
+        raise FiteError("the template was made for another body", path=subject.root,
+                        field="body_id", expected=tpl.body_id, found=body.fingerprint())
+    paths = _select_frames(subject.frame_paths(split), max_frames)
+    if not paths:
+        raise FiteError(f"the subject has no {split} frames", path=subject.root / split)
+    minimal = template_from_body(body, n_body_points or tpl.num_points)
+    dt, db, st, sb = [], [], [], []
+    for p in paths:
+        fr = subject.load_frame(p)
+        pp, pn = pose_canonical_points(body, tpl.points, tpl.normals, tpl.point_weights,
+                                       fr.pose, fr.transl)
+        bp, bn = pose_canonical_points(body, minimal.points, minimal.normals,
+                                       minimal.point_weights, fr.pose, fr.transl)
+        mt = point_metrics(pp, pn, fr.scan_pc, fr.scan_n)
+        mb = point_metrics(bp, bn, fr.scan_pc, fr.scan_n)
+        dt.append(mt["d_cham"])
+        db.append(mb["d_cham"])
+        st.append(mt["s_cos"])
+        sb.append(mb["s_cos"])
+    return {"frames": len(paths), "d_cham_template": float(np.mean(dt)),
+            "d_cham_body": float(np.mean(db)), "ratio": float(np.mean(dt) / np.mean(db)),
+            "s_cos_template": float(np.mean(st)), "s_cos_body": float(np.mean(sb)),
+            "d_cham_template_x1e5": float(np.mean(dt) * 1e5),
+            "d_cham_body_x1e5": float(np.mean(db) * 1e5)}

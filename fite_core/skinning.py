@@ -1,0 +1,636 @@
+"""Skinning fields in canonical space: the diffused field of FITE (paper A.2) and FITE-NS.
+
+A skinning field maps a canonical point ``[3]`` to 24 skinning weights. Both fields here live
+in CANONICAL space (the body posed into FITE's canonical pose,
+:func:`fite_core.template.body_in_canonical_pose`).
+
+* :class:`SkinningField` - the diffused field: 24 channels on a regular grid (the cube of
+  DESIGN.md section 6), queried by trilinear interpolation with border clamp, differentiable
+  w.r.t. the points. Built by :func:`build_diffused_field` (numerics in
+  :mod:`fite_core.skinning_solve`), saved as one ``.npz`` plus a ``.toml`` beside it.
+* :class:`NearestPointField` - the weights of the nearest canonical body vertex (FITE-NS).
+
+:func:`check_field` measures a field against its body (surface error, smoothness along probe
+lines through loose-clothing space, value ranges) and :func:`bench_skinning` times builds and
+queries.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import os
+import resource
+import tempfile
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from fite_core.body import NUM_JOINTS, BodyModel, load_body
+from fite_core.errors import FiteError
+from fite_core.fileio import (
+    config_from_dict,
+    load_npz,
+    require_array,
+    save_npz_atomic,
+    to_toml,
+    write_text_atomic,
+)
+from fite_core.lbs import canonical_pose, joint_transforms
+from fite_core.skinning_solve import (
+    GridSpec,
+    solve_field,
+    surface_gradients,
+    total_iterations,
+)
+from fite_core.template import body_in_canonical_pose
+
+FIELD_FORMAT = "fite-skinning-field-1"
+DEFAULT_RESOLUTION = 128
+_QUERY_CHUNK = 1 << 16
+
+
+@dataclasses.dataclass
+class DiffusedFieldConfig:
+    """How a diffused skinning field is built (saved as TOML beside the field).
+
+    Attributes:
+        resolution: grid nodes per axis ``R`` (``R^3`` nodes).
+        lambda_p: value term weight (paper: 1e3), per body vertex.
+        lambda_g: gradient term weight (paper: 5e-2), per body vertex.
+        lambda_reg: Hessian regulariser weight (paper: 1), volume integral in metres.
+        box_scale: cube side / largest extent of the canonical body (DESIGN.md: 1.1).
+        gradient_mode: ``"ls"`` (least-squares tangent gradient, exact for linear data) or
+            ``"mean"`` (Eq. (3) literally); see :func:`surface_gradients`.
+        coarsest: resolution of the coarsest level of the coarse-to-fine solve.
+        coarse_iters: CG iterations on the coarsest level.
+        fine_iters: CG iterations on each finer level (warm-started).
+        tol: relative residual at which a level stops early.
+        channel_chunk: channels solved together; 0 = choose from the resolution (memory).
+        storage: ``"float32"`` or ``"float16"`` grid in the saved file.
+    """
+
+    resolution: int = DEFAULT_RESOLUTION
+    lambda_p: float = 1e3
+    lambda_g: float = 5e-2
+    lambda_reg: float = 1.0
+    box_scale: float = 1.1
+    gradient_mode: str = "ls"
+    coarsest: int = 16
+    coarse_iters: int = 300
+    fine_iters: int = 40
+    tol: float = 1e-5
+    channel_chunk: int = 0
+    storage: str = "float32"
+
+    def validate(self) -> None:
+        checks = [
+            ("resolution", self.resolution >= 4, ">= 4", self.resolution),
+            ("lambda_p", self.lambda_p > 0, "> 0", self.lambda_p),
+            ("lambda_g", self.lambda_g >= 0, ">= 0", self.lambda_g),
+            ("lambda_reg", self.lambda_reg > 0, "> 0", self.lambda_reg),
+            ("box_scale", self.box_scale >= 1.0, ">= 1", self.box_scale),
+            ("gradient_mode", self.gradient_mode in ("ls", "mean"), "'ls' or 'mean'",
+             self.gradient_mode),
+            ("coarsest", self.coarsest >= 4, ">= 4", self.coarsest),
+            ("storage", self.storage in ("float32", "float16"), "'float32' or 'float16'",
+             self.storage),
+        ]
+        for field, ok, want, got in checks:
+            if not ok:
+                raise FiteError("bad skinning config value", field=field, expected=want,
+                                found=repr(got))
+
+    def chunk(self) -> int:
+        """Channels per solve chunk (auto: about 25M unknowns at once, a divisor of 24)."""
+        if self.channel_chunk > 0:
+            return min(NUM_JOINTS, int(self.channel_chunk))
+        fit = max(1, int(25e6 // self.resolution ** 3))
+        return max(d for d in (1, 2, 3, 4, 6, 8, 12, 24) if d <= fit)
+
+
+def canonical_joints(body: BodyModel) -> np.ndarray:
+    """The body's joints ``[24, 3]`` posed into the canonical pose."""
+    _, j = joint_transforms(canonical_pose(), torch.as_tensor(body.joints), body.parents)
+    return j[0].numpy()
+
+
+def _as_points(points: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, tuple[int, ...]]:
+    p = torch.as_tensor(points)
+    if p.ndim < 1 or p.shape[-1] != 3:
+        raise FiteError("wrong shape", field="points", expected="[N,3] or [B,N,3]",
+                        found=str(list(p.shape)))
+    return p.reshape(-1, 3), tuple(p.shape[:-1])
+
+
+def _renormalise(values: torch.Tensor) -> torch.Tensor:
+    """Clip ``[..., 24]`` to [0, 1] and divide by the channel sum (in place, returned)."""
+    values.clamp_(0.0, 1.0)
+    s = values.sum(-1, keepdim=True)
+    values.div_(s.clamp_min(1e-12))
+    return values
+
+
+class SkinningField:
+    """A diffused skinning field on a regular grid in canonical space.
+
+    Args:
+        values: node values ``[R, R, R, 24]`` (channels last; node ``(i, j, k)`` at
+            ``origin + h (i, j, k)``), clipped to [0, 1] with channel sums 1.
+        grid: the grid's box and resolution.
+        body_id: :meth:`BodyModel.fingerprint` of the body the field was built for.
+        field_id: identity of the field (a hash of its values; computed when empty).
+        meta: provenance: ``body_spec``, ``config``, solve statistics...
+    """
+
+    kind = "diffused"
+
+    def __init__(self, values: torch.Tensor | np.ndarray, grid: GridSpec, body_id: str,
+                 field_id: str = "", meta: dict[str, Any] | None = None) -> None:
+        v = torch.as_tensor(values, dtype=torch.float32)
+        r = grid.resolution
+        if tuple(v.shape) != (r, r, r, NUM_JOINTS):
+            raise FiteError("wrong shape", field="values", expected=f"[{r},{r},{r},24]",
+                            found=str(list(v.shape)))
+        self.grid = grid
+        self.values = v.contiguous()
+        self.body_id = str(body_id)
+        self.meta = dict(meta or {})
+        self.field_id = field_id or self._hash()
+        self._origin = torch.tensor(grid.origin, dtype=torch.float32, device=v.device)
+        self._corner = self._corner_offsets(v.device)
+
+    # ---------------------------------------------------------------- basics
+    @property
+    def resolution(self) -> int:
+        return self.grid.resolution
+
+    @property
+    def device(self) -> torch.device:
+        return self.values.device
+
+    def _hash(self) -> str:
+        h = hashlib.sha256()
+        h.update(np.asarray([*self.grid.origin, self.grid.side, self.grid.resolution]).tobytes())
+        h.update(self.values.cpu().numpy().tobytes())
+        return h.hexdigest()[:16]
+
+    def _corner_offsets(self, device: torch.device) -> torch.Tensor:
+        r = self.grid.resolution
+        return torch.tensor([((c >> 2 & 1) * r + (c >> 1 & 1)) * r + (c & 1) for c in range(8)],
+                            dtype=torch.int64, device=device)
+
+    def to(self, device: str | torch.device) -> SkinningField:
+        """Move the grid to ``device`` (in place); returns ``self``."""
+        device = torch.device(device)
+        self.values = self.values.to(device)
+        self._origin = self._origin.to(device)
+        self._corner = self._corner.to(device)
+        return self
+
+    # ---------------------------------------------------------------- queries
+    def _stencil(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``p [N,3]`` -> (flat corner ids ``[N,8]``, fractions ``[N,3]``, inside ``[N,3]``)."""
+        r = self.grid.resolution
+        u = (p - self._origin) / self.grid.spacing
+        inside = (u > 0) & (u < r - 1)
+        u = u.clamp(0.0, r - 1.0)
+        i0 = u.detach().floor().clamp_(max=r - 2)
+        f = u - i0
+        i0 = i0.long()
+        base = (i0[:, 0] * r + i0[:, 1]) * r + i0[:, 2]
+        return base[:, None] + self._corner, f, inside
+
+    @staticmethod
+    def _corner_weights(f: torch.Tensor) -> torch.Tensor:
+        """Trilinear corner weights ``[N, 8]`` from fractions ``[N, 3]`` (corner order
+        ``c = 4 x + 2 y + z``)."""
+        g = 1.0 - f
+        wx = torch.stack([g[:, 0], f[:, 0]], 1)
+        wy = torch.stack([g[:, 1], f[:, 1]], 1)
+        wz = torch.stack([g[:, 2], f[:, 2]], 1)
+        return (wx[:, :, None, None] * wy[:, None, :, None] * wz[:, None, None, :]).reshape(-1, 8)
+
+    def _query_flat(self, p: torch.Tensor) -> torch.Tensor:
+        idx, f, _ = self._stencil(p)
+        w = self._corner_weights(f)
+        vals = self.values.view(-1, NUM_JOINTS)[idx]  # [N, 8, 24]
+        return torch.bmm(w[:, None, :], vals)[:, 0]
+
+    def query(self, points: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """Weights at canonical points: ``[N, 3]`` or ``[B, N, 3]`` -> ``[..., N, 24]``.
+
+        Trilinear interpolation; outside the box the value of the nearest box point (border
+        clamp, zero gradient). Differentiable w.r.t. ``points``.
+        """
+        p, lead = _as_points(points)
+        p = p.to(device=self.device, dtype=torch.float32)
+        if p.shape[0] <= _QUERY_CHUNK:
+            out = self._query_flat(p)
+        else:
+            out = torch.cat([self._query_flat(c) for c in p.split(_QUERY_CHUNK)], 0)
+        return out.reshape(*lead, NUM_JOINTS)
+
+    def query_with_grad(self, points: torch.Tensor | np.ndarray
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Weights and their spatial Jacobian: ``[N, 3]`` -> ``([N, 24], dW/dx [N, 24, 3])``
+        (zero along an axis where the point is outside the box)."""
+        p, lead = _as_points(points)
+        p = p.to(device=self.device, dtype=torch.float32).detach()
+        ws, js = [], []
+        for chunk in p.split(_QUERY_CHUNK):
+            idx, f, inside = self._stencil(chunk)
+            g = 1.0 - f
+            lin = torch.stack([g, f], 1)  # [N, 2, 3]: weight of corner offset 0/1 per axis
+            sgn = torch.tensor([-1.0, 1.0], device=p.device)
+            wx, wy, wz = lin[:, :, 0], lin[:, :, 1], lin[:, :, 2]
+            w = (wx[:, :, None, None] * wy[:, None, :, None] * wz[:, None, None, :])
+            dx = sgn[None, :, None, None] * wy[:, None, :, None] * wz[:, None, None, :]
+            dy = wx[:, :, None, None] * sgn[None, None, :, None] * wz[:, None, None, :]
+            dz = wx[:, :, None, None] * wy[:, None, :, None] * sgn[None, None, None, :]
+            dw = torch.stack([dx.expand_as(w), dy.expand_as(w), dz.expand_as(w)], -1)
+            dw = dw.reshape(-1, 8, 3) * (inside.float() / self.grid.spacing)[:, None, :]
+            vals = self.values.view(-1, NUM_JOINTS)[idx]  # [N, 8, 24]
+            ws.append(torch.bmm(w.reshape(-1, 1, 8), vals)[:, 0])
+            js.append(torch.einsum("nsc,nsa->nca", vals, dw))
+        return (torch.cat(ws).reshape(*lead, NUM_JOINTS),
+                torch.cat(js).reshape(*lead, NUM_JOINTS, 3))
+
+    # ---------------------------------------------------------------- files
+    def save(self, path: str | Path, storage: str | None = None) -> None:
+        """Write ``path`` (.npz: grid + metadata) and ``path.with_suffix('.toml')``.
+
+        ``storage`` ``"float16"`` halves the file (values are renormalised on load); default
+        the config's choice, else float32.
+        """
+        path = Path(path)
+        storage = storage or str(self.meta.get("config", {}).get("storage", "float32"))
+        if storage not in ("float32", "float16"):
+            raise FiteError("unknown storage type", field="storage",
+                            expected="'float32' or 'float16'", found=repr(storage))
+        cfg = self.meta.get("config", {})
+        lambdas = [float(cfg.get(k, math.nan)) for k in ("lambda_p", "lambda_g", "lambda_reg")]
+        values = self.values.detach().cpu().numpy().astype(storage)
+        save_npz_atomic(
+            path, format=np.array(FIELD_FORMAT), kind=np.array(self.kind),
+            values=values, origin=np.asarray(self.grid.origin, np.float64),
+            side=np.array(self.grid.side, np.float64),
+            resolution=np.array(self.grid.resolution, np.int64),
+            lambdas=np.asarray(lambdas, np.float64),
+            body_id=np.array(self.body_id), field_id=np.array(self.field_id),
+            body_spec=np.array(str(self.meta.get("body_spec", ""))),
+            storage=np.array(storage),
+        )
+        info = {"format": FIELD_FORMAT, "kind": self.kind, "field_id": self.field_id,
+                "body_id": self.body_id, "resolution": self.grid.resolution,
+                "origin": list(self.grid.origin), "side": self.grid.side, "storage": storage,
+                "meta": {k: v for k, v in self.meta.items() if v is not None}}
+        write_text_atomic(path.with_suffix(".toml"), to_toml(info))
+
+    @classmethod
+    def load(cls, path: str | Path, body: BodyModel | None = None) -> SkinningField:
+        """Read a field; with ``body``, refuse a field built for another body."""
+        path = Path(path)
+        data = load_npz(path)
+        fmt = str(data.get("format", ""))
+        if fmt != FIELD_FORMAT:
+            raise FiteError("not a skinning field file", path=path, field="format",
+                            expected=FIELD_FORMAT, found=fmt or "missing")
+        res = int(require_array(data, "resolution", path, (), dtype_kind="iu"))
+        if res < 4:
+            raise FiteError("bad resolution", path=path, field="resolution", expected=">= 4",
+                            found=str(res))
+        origin = require_array(data, "origin", path, (3,))
+        side = float(require_array(data, "side", path, ()))
+        if not side > 0:
+            raise FiteError("bad box", path=path, field="side", expected="> 0",
+                            found=str(side))
+        values = require_array(data, "values", path, (res, res, res, NUM_JOINTS),
+                               dtype_kind="f")
+        for key in ("body_id", "field_id", "body_spec", "storage", "kind"):
+            if key not in data:
+                raise FiteError("missing key", path=path, field=key, expected="present",
+                                found=f"keys {sorted(data)}")
+        body_id = str(data["body_id"])
+        if body is not None and body.fingerprint() != body_id:
+            raise FiteError("the skinning field was built for another body", path=path,
+                            field="body_id", expected=f"{body.fingerprint()} ({body.name})",
+                            found=body_id)
+        v = torch.from_numpy(values.astype(np.float32))
+        if values.dtype != np.float32:
+            _renormalise(v)
+        elif float(v.min()) < -1e-6 or float(v.max()) > 1 + 1e-6:
+            raise FiteError("weights outside [0, 1]", path=path, field="values",
+                            expected="values in [0, 1]",
+                            found=f"[{float(v.min()):.4g}, {float(v.max()):.4g}]")
+        meta: dict[str, Any] = {"body_spec": str(data["body_spec"]),
+                                "storage": str(data["storage"])}
+        lam = require_array(data, "lambdas", path, (3,))
+        meta["config"] = {"lambda_p": float(lam[0]), "lambda_g": float(lam[1]),
+                          "lambda_reg": float(lam[2])}
+        toml_path = path.with_suffix(".toml")
+        if toml_path.exists():
+            from fite_core.fileio import read_toml
+
+            meta.update(read_toml(toml_path).get("meta", {}))
+        grid = GridSpec(tuple(float(x) for x in origin), side, res)  # type: ignore[arg-type]
+        return cls(v, grid, body_id, str(data["field_id"]), meta)
+
+    def config(self) -> DiffusedFieldConfig | None:
+        """The build configuration recorded in the metadata (None if not recorded)."""
+        cfg = self.meta.get("config")
+        if not isinstance(cfg, dict) or "resolution" not in cfg:
+            return None
+        return config_from_dict(DiffusedFieldConfig, cfg)
+
+
+class NearestPointField:
+    """FITE-NS: the weights of the nearest canonical body vertex (same query interface)."""
+
+    kind = "nearest"
+
+    def __init__(self, body: BodyModel) -> None:
+        from scipy.spatial import cKDTree
+
+        self.canonical_vertices = body_in_canonical_pose(body)
+        self._tree = cKDTree(self.canonical_vertices.astype(np.float64))
+        self._weights = torch.from_numpy(body.weights.copy())
+        self.body_id = body.fingerprint()
+        self.field_id = f"nearest-{self.body_id}"
+        self.meta: dict[str, Any] = {"body_spec": body.name}
+
+    @property
+    def device(self) -> torch.device:
+        return self._weights.device
+
+    def to(self, device: str | torch.device) -> NearestPointField:
+        self._weights = self._weights.to(device)
+        return self
+
+    def query(self, points: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """``[N, 3]`` or ``[B, N, 3]`` -> ``[..., N, 24]``; piecewise constant, so the
+        gradient w.r.t. the points is zero (but flows)."""
+        p, lead = _as_points(points)
+        _, idx = self._tree.query(p.detach().cpu().double().numpy(), workers=1)
+        out = self._weights[torch.from_numpy(np.asarray(idx, np.int64)).to(self.device)]
+        if p.requires_grad:
+            out = out + 0.0 * p[:, :1].to(out)
+        return out.reshape(*lead, NUM_JOINTS)
+
+    def query_with_grad(self, points: torch.Tensor | np.ndarray
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+        w = self.query(torch.as_tensor(points).detach())
+        return w, torch.zeros(*w.shape, 3, dtype=w.dtype, device=w.device)
+
+
+# ---------------------------------------------------------------- building
+
+
+def build_diffused_field(
+    body: BodyModel,
+    config: DiffusedFieldConfig | None = None,
+    progress: bool = True,
+    body_spec: str | None = None,
+) -> SkinningField:
+    """Solve the diffused skinning field of ``body`` (paper A.2) in canonical space.
+
+    Along-surface gradients of the 24 channels at the canonical vertices (Eq. (3)), the
+    coarse-to-fine solve of Eq. (4)-(5) on the grid of DESIGN.md section 6, clip to [0, 1],
+    renormalise. ``body_spec`` (``"open"`` or a path) is recorded so that checks can reload
+    the body.
+    """
+    config = config or DiffusedFieldConfig()
+    config.validate()
+    t0 = time.perf_counter()
+    canon = body_in_canonical_pose(body).astype(np.float64)
+    grads = surface_gradients(canon, body.faces, body.weights, config.gradient_mode)
+    grid = GridSpec.around(canon, config.resolution, config.box_scale)
+    chunk = config.chunk()
+    total = total_iterations(config.resolution, config.coarsest, config.coarse_iters,
+                             config.fine_iters, NUM_JOINTS, chunk)
+    ticks: Iterator[int] | None = None
+    if progress:
+        from fite_core.cli.common import progress as progress_bar
+
+        ticks = progress_bar(range(total), desc=f"skinning solve {config.resolution}^3",
+                             total=total)
+
+    def on_iter(count: int) -> None:
+        for _ in range(count):
+            next(ticks, None)  # type: ignore[arg-type]
+
+    values, stats = solve_field(
+        grid, canon, body.weights, grads, config.lambda_p, config.lambda_g, config.lambda_reg,
+        coarsest=config.coarsest, coarse_iters=config.coarse_iters,
+        fine_iters=config.fine_iters, tol=config.tol, channel_chunk=chunk,
+        on_iter=on_iter if ticks is not None else None)
+    if ticks is not None:
+        for _ in ticks:  # finish (and close) the bar
+            pass
+    v = _renormalise(torch.from_numpy(values))
+    meta = {
+        "body_spec": body_spec if body_spec is not None else body.name,
+        "body_name": body.name,
+        "config": dataclasses.asdict(config),
+        "solve_seconds": round(time.perf_counter() - t0, 3),
+        "levels": [list(lv) for lv in stats.levels],
+        "threads": torch.get_num_threads(),
+    }
+    return SkinningField(v, grid, body.fingerprint(), meta=meta)
+
+
+# ---------------------------------------------------------------- checks
+
+
+def probe_lines(body: BodyModel, spacing: float = 1e-3) -> list[np.ndarray]:
+    """Probe lines through loose-clothing space, from the body's canonical joints.
+
+    Lines (samples ``spacing`` apart, canonical space): across the gap between the legs at
+    four heights (thigh to shin), the same 15 cm in front of the legs, vertical lines under
+    each upper arm beside the torso, and horizontal lines from the torso out under both arms.
+    Each line is ``[S, 3]``; :func:`check_field` keeps the samples 5-15 cm outside the skin.
+    """
+    j = canonical_joints(body).astype(np.float64)
+    n = {name: i for i, name in enumerate(body.joint_names)}
+
+    def leg(side: str, t: float) -> np.ndarray:
+        hip, knee, ankle = j[n[f"{side}_hip"]], j[n[f"{side}_knee"]], j[n[f"{side}_ankle"]]
+        return hip + t * (knee - hip) if t <= 1 else knee + (t - 1) * (ankle - knee)
+
+    segs: list[tuple[np.ndarray, np.ndarray]] = []
+    front = np.array([0.0, 0.0, 0.15])
+    for t in (0.5, 0.8, 1.1, 1.4):
+        a, b = leg("L", t), leg("R", t)
+        segs.append((a, b))
+        segs.append((a + front, b + front))
+    for side in ("L", "R"):
+        sh, el = j[n[f"{side}_shoulder"]], j[n[f"{side}_elbow"]]
+        low = j[n["spine1"]][1]
+        for s in (0.25, 0.5):
+            top = sh + s * (el - sh)
+            segs.append((top, np.array([top[0], low, top[2]])))
+    l_el, r_el = j[n["L_elbow"]], j[n["R_elbow"]]
+    for y in (0.5 * (j[n["L_shoulder"]][1] + j[n["spine2"]][1]), j[n["spine3"]][1]):
+        segs.append((np.array([l_el[0], y, 0.5 * (l_el[2] + r_el[2])]),
+                     np.array([r_el[0], y, 0.5 * (l_el[2] + r_el[2])])))
+    lines = []
+    for a, b in segs:
+        length = float(np.linalg.norm(b - a))
+        m = max(2, int(length / spacing) + 1)
+        t = np.linspace(0.0, 1.0, m)[:, None]
+        lines.append((a + t * (b - a)).astype(np.float32))
+    return lines
+
+
+def _outside_distance(body: BodyModel, canon: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Signed distance of ``pts [M,3]`` to the canonical body (positive outside)."""
+    import igl
+
+    s, _, _, _ = igl.signed_distance(
+        pts.astype(np.float64), canon.astype(np.float64), body.faces.astype(np.int64),
+        igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
+    return np.asarray(s)
+
+
+def max_jump(field: SkinningField | NearestPointField, lines: Sequence[np.ndarray],
+             masks: Sequence[np.ndarray]) -> float:
+    """Largest change of any channel between consecutive line samples both in the mask."""
+    worst = 0.0
+    for line, mask in zip(lines, masks, strict=True):
+        keep = mask[1:] & mask[:-1]
+        if not keep.any():
+            continue
+        w = field.query(torch.from_numpy(line)).detach().cpu()
+        d = (w[1:] - w[:-1]).abs().amax(1)[torch.from_numpy(keep)]
+        worst = max(worst, float(d.max()))
+    return worst
+
+
+def check_field(field: SkinningField, body: BodyModel, band: tuple[float, float] = (0.05, 0.15)
+                ) -> dict[str, Any]:
+    """Measure a diffused field against its body.
+
+    Returns a dict: ``surface_l1`` (mean over body vertices of the L1 difference between the
+    field's and the body's weight vectors), ``max_jump`` (largest change of any channel
+    between samples 1 mm apart on :func:`probe_lines`, over samples ``band`` metres outside
+    the skin), ``max_jump_nearest`` (the same for :class:`NearestPointField`), ``value_min``,
+    ``value_max``, ``sum_err`` (largest ``|channel sum - 1|`` over the grid nodes and every
+    sample queried), ``resolution``, ``probe_samples``.
+    """
+    if field.body_id != body.fingerprint():
+        raise FiteError("the skinning field was built for another body", field="body_id",
+                        expected=body.fingerprint(), found=field.body_id)
+    canon = body_in_canonical_pose(body)
+    w_surf = field.query(torch.from_numpy(canon)).detach().cpu()
+    surface_l1 = float((w_surf - torch.from_numpy(body.weights)).abs().sum(1).mean())
+    lines = probe_lines(body)
+    dist = _outside_distance(body, canon, np.concatenate(lines, 0))
+    masks, k = [], 0
+    for line in lines:
+        d = dist[k:k + len(line)]
+        k += len(line)
+        masks.append((d >= band[0]) & (d <= band[1]))
+    jump = max_jump(field, lines, masks)
+    jump_nn = max_jump(NearestPointField(body), lines, masks)
+    vals = field.values
+    probe_w = field.query(torch.from_numpy(np.concatenate(lines, 0))).detach().cpu()
+    sums = torch.cat([vals.reshape(-1, NUM_JOINTS).sum(1).cpu(), w_surf.sum(1),
+                      probe_w.sum(1)])
+    return {
+        "surface_l1": surface_l1,
+        "max_jump": jump,
+        "max_jump_nearest": jump_nn,
+        "value_min": float(vals.min()),
+        "value_max": float(vals.max()),
+        "sum_err": float((sums.double() - 1.0).abs().max()),
+        "resolution": field.resolution,
+        "probe_samples": int(sum(int(m.sum()) for m in masks)),
+    }
+
+
+# ---------------------------------------------------------------- benchmark
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def reference_grid_sample(field: SkinningField, points: torch.Tensor) -> torch.Tensor:
+    """The straightforward query: ``F.grid_sample`` on a channels-first copy of the grid
+    (border padding, aligned corners) -> ``[N, 24]`` (the benchmark's reference)."""
+    grid = field.values.permute(3, 2, 1, 0)[None].contiguous()  # [1, 24, Z, Y, X]
+    return _grid_sample(grid, field, points)
+
+
+def _grid_sample(grid_cf: torch.Tensor, field: SkinningField, points: torch.Tensor
+                 ) -> torch.Tensor:
+    o = torch.tensor(field.grid.origin, dtype=torch.float32)
+    g = (points - o) / field.grid.side * 2.0 - 1.0
+    out = F.grid_sample(grid_cf, g[None, None, None], mode="bilinear", padding_mode="border",
+                        align_corners=True)
+    return out[0, :, 0, 0].T
+
+
+def bench_skinning(resolutions: Sequence[int], body: BodyModel | None = None,
+                   n_query: int = 1_000_000, progress: bool = False,
+                   body_spec: str = "open") -> list[dict[str, Any]]:
+    """Build, check and time the diffused field at each resolution (ascending).
+
+    One dict per resolution: ``solve_s``, ``peak_rss_mb`` (process peak so far, so read in
+    ascending order), ``surface_l1``, ``max_jump``, ``file_mb_f32``, ``file_mb_f16``,
+    ``query_pts_per_s`` beside ``ref_grid_sample_pts_per_s`` (plain ``F.grid_sample`` on the
+    same grid and points, same run) and their largest disagreement, ``threads``, ``load``.
+    """
+    body = body or load_body(body_spec)
+    rows: list[dict[str, Any]] = []
+    for res in sorted(int(r) for r in resolutions):
+        cfg = DiffusedFieldConfig(resolution=res)
+        t0 = time.perf_counter()
+        field = build_diffused_field(body, cfg, progress=progress, body_spec=body_spec)
+        solve_s = time.perf_counter() - t0
+        rss = _peak_rss_mb()
+        chk = check_field(field, body)
+        with tempfile.TemporaryDirectory() as tmp:
+            sizes = {}
+            for st in ("float32", "float16"):
+                p = Path(tmp) / f"field_{st}.npz"
+                field.save(p, storage=st)
+                sizes[st] = p.stat().st_size / 2**20
+        gen = torch.Generator().manual_seed(0)
+        lo = torch.tensor(field.grid.origin, dtype=torch.float32)
+        pts = lo + torch.rand(n_query, 3, generator=gen) * field.grid.side
+        cf = field.values.permute(3, 2, 1, 0)[None].contiguous()
+        with torch.no_grad():
+            field.query(pts[:1000])
+            _grid_sample(cf, field, pts[:1000])
+            t = time.perf_counter()
+            ours = field.query(pts)
+            t_ours = time.perf_counter() - t
+            t = time.perf_counter()
+            ref = _grid_sample(cf, field, pts)
+            t_ref = time.perf_counter() - t
+        rows.append({
+            "resolution": res,
+            "solve_s": round(solve_s, 2),
+            "peak_rss_mb": round(rss, 1),
+            "surface_l1": round(chk["surface_l1"], 5),
+            "max_jump": round(chk["max_jump"], 5),
+            "max_jump_nearest": round(chk["max_jump_nearest"], 5),
+            "sum_err": chk["sum_err"],
+            "file_mb_f32": round(sizes["float32"], 2),
+            "file_mb_f16": round(sizes["float16"], 2),
+            "query_pts_per_s": round(n_query / t_ours),
+            "ref_grid_sample_pts_per_s": round(n_query / t_ref),
+            "query_vs_ref_max_diff": float((ours - ref).abs().max()),
+            "n_query": n_query,
+            "threads": torch.get_num_threads(),
+            "load": round(os.getloadavg()[0], 2),
+        })
+        del field, cf, ours, ref
+    return rows
