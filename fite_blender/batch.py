@@ -122,6 +122,8 @@ def bench(context: Any, obj: Any, frames: int) -> list[dict]:
         t0 = time.perf_counter()
         avatar_object.update_avatar_object(obj, f)
         handler.append(time.perf_counter() - t0)
+    for i in range(n):  # fill the cache, then time scrubbing over cached frames
+        scene.frame_set(scene.frame_start + i)
     t0 = time.perf_counter()
     for i in range(n):
         scene.frame_set(scene.frame_start + i)
@@ -134,6 +136,10 @@ def bench(context: Any, obj: Any, frames: int) -> list[dict]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from fite_core.errors import FiteError
+
+    if not (Path(args.avatar) / "checkpoint.pt").is_file():
+        raise FiteError("not a stage-two run folder (no checkpoint.pt)", path=args.avatar)
     import bpy
 
     import fite_blender

@@ -26,6 +26,7 @@ import bpy
 import numpy as np
 import torch
 
+from fite_blender.synth_cli import CONFIG_FILE, GARMENT_FILE, SPLITS_FILE, TIMING_FILE
 from fite_core.body import BodyModel, load_body
 from fite_core.errors import FiteError
 from fite_core.fileio import save_config, save_npz_atomic, to_toml, write_text_atomic
@@ -33,11 +34,6 @@ from fite_core.garments import Garment, GarmentConfig, make_garment
 from fite_core.lbs import canonical_pose, pose_body
 from fite_core.motion import PoseSequence, load_motion, procedural_motion, warmup
 from fite_core.scans import ScanFrame, SubjectInfo, outer_surface_samples, write_frame
-
-GARMENT_FILE = "garment.npz"
-SPLITS_FILE = "splits.toml"
-CONFIG_FILE = "synth.toml"
-TIMING_FILE = "synth_timing.toml"
 
 
 @dataclasses.dataclass
@@ -234,7 +230,7 @@ def _add_cloth(obj: bpy.types.Object, cfg: SynthConfig, frame_end: int) -> bpy.t
     s.compression_stiffness = float(cfg.stiffness)
     s.shear_stiffness = float(cfg.stiffness) / 3
     s.bending_stiffness = float(cfg.bending)
-    s.air_damping = 1.0
+    s.air_damping = 0.3
     s.vertex_group_mass = "pin"
     s.pin_stiffness = 1.0
     c = cloth.collision_settings

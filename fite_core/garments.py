@@ -52,7 +52,7 @@ class GarmentConfig:
     outfit: str = "dress"
     resolution: float = 0.025
     ease: float = 0.015
-    flare: float = 0.16
+    flare: float = 0.1
     smooth_weights: int = 8
 
 
@@ -187,7 +187,7 @@ def _ring_garment(body: BodyModel, cfg: GarmentConfig) -> tuple[np.ndarray, np.n
 
     if cfg.outfit == "dress":
         y_top = armpit - 0.03
-        y_bottom = y_knee - 0.14
+        y_bottom = y_knee - 0.11
     else:  # skirt
         y_top = y_waist
         y_bottom = y_hipj - 0.42 * (y_hipj - y_knee)

@@ -192,13 +192,16 @@ class SearchConfig:
     """Broyden root finding of ``LBS(x_c; w(x_c)) = x_d`` (SNARF's settings).
 
     A candidate is valid when its residual ``|LBS(x_c) - x_d|`` (metres) fell below
-    ``cvg_thresh``; a search stops early when the residual exceeds ``dvg_thresh``.
+    ``cvg_thresh``; a search stops early when the residual exceeds ``dvg_thresh``. Candidates
+    within ``unique_tol`` metres of an earlier valid candidate of the same point are the same
+    root and are marked invalid (0 keeps them all), so each root is evaluated once.
     """
 
     max_steps: int = 50
     cvg_thresh: float = 1e-5
     dvg_thresh: float = 1.0
     chunk: int = 100_000
+    unique_tol: float = 1e-4
 
 
 @dataclasses.dataclass
@@ -303,7 +306,19 @@ def search_correspondences(
             resid[s:s + rows] = br.reshape(-1, k)
             steps = max(steps, st)
     valid = torch.isfinite(resid) & (resid < cfg.cvg_thresh) & torch.isfinite(xc).all(-1)
+    if cfg.unique_tol > 0 and k > 1:
+        valid = _drop_duplicates(xc, valid, cfg.unique_tol)
     return Correspondences(xc=xc, valid=valid, residual=resid, steps=steps)
+
+
+def _drop_duplicates(xc: torch.Tensor, valid: torch.Tensor, tol: float) -> torch.Tensor:
+    """Invalidate candidates that repeat an earlier valid candidate of the same point (several
+    initial bones usually converge to the same root): ``xc [N,K,3]``, ``valid [N,K]``."""
+    d = torch.cdist(xc, xc)  # [N,K,K]
+    k = xc.shape[1]
+    earlier = torch.ones(k, k, dtype=torch.bool, device=xc.device).tril(-1)
+    dup = ((d < tol) & earlier & valid[:, None, :]).any(-1)
+    return valid & ~dup
 
 
 # ----------------------------------------------------------------------------- aggregation

@@ -560,6 +560,10 @@ def joint_limits() -> tuple[np.ndarray, np.ndarray]:
     return lim[..., 0].copy(), lim[..., 1].copy()
 
 
+# (poses [T,24,3], translation eased in from the origin [T,3], progression [T,3] | None)
+_Motion = tuple[np.ndarray, np.ndarray, np.ndarray | None]
+
+
 def _qx(a: np.ndarray) -> np.ndarray:
     return axis_angle_to_quat(np.stack([a, 0 * a, 0 * a], -1))
 
@@ -582,9 +586,10 @@ def _arms(p: np.ndarray, lower: np.ndarray, swing: np.ndarray, elbow: np.ndarray
     p[:, 19, 1] = elbow
 
 
-def _gait(t: np.ndarray, period: float, hip: float, hip_bias: float, knee_base: float,
-          knee: float, arm_lower: float, arm_swing: float, elbow: float, lean: float,
-          speed: float, bounce: float) -> tuple[np.ndarray, np.ndarray]:
+def _gait(t: np.ndarray, tau: np.ndarray, period: float, hip: float, hip_bias: float,
+          knee_base: float, knee: float, arm_lower: float, arm_swing: float, elbow: float,
+          lean: float,
+          speed: float, bounce: float) -> _Motion:
     phi = 2 * np.pi * t / period
     p = np.zeros((len(t), 24, 3))
     for j_hip, j_knee, j_ankle, off in ((1, 4, 7, 0.0), (2, 5, 8, np.pi)):
@@ -598,19 +603,20 @@ def _gait(t: np.ndarray, period: float, hip: float, hip_bias: float, knee_base: 
     p[:, 12, 1] = -0.03 * np.sin(phi)
     _arms(p, np.full(len(t), arm_lower), arm_swing * np.sin(phi),
           elbow + 0.1 * elbow * np.sin(phi))
-    tr = np.stack([0.01 * np.sin(phi), bounce * np.cos(2 * phi) - bounce, speed * t], -1)
-    return p, tr
+    tr = np.stack([0.01 * np.sin(phi), bounce * np.cos(2 * phi) - bounce, 0 * t], -1)
+    prog = np.stack([0 * t, 0 * t, speed * tau], -1)
+    return p, tr, prog
 
 
-def _walk(t: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    return _gait(t, 1.1, 0.42, -0.05, 0.08, 0.6, 1.25, 0.28, 0.25, 0.03, 1.2, 0.015)
+def _walk(t: np.ndarray, tau: np.ndarray, rng: np.random.Generator) -> _Motion:
+    return _gait(t, tau, 1.1, 0.42, -0.05, 0.08, 0.6, 1.25, 0.28, 0.25, 0.03, 1.2, 0.015)
 
 
-def _run(t: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    return _gait(t, 0.72, 0.62, -0.2, 0.3, 1.2, 1.3, 0.5, 1.3, 0.15, 3.0, 0.035)
+def _run(t: np.ndarray, tau: np.ndarray, rng: np.random.Generator) -> _Motion:
+    return _gait(t, tau, 0.72, 0.62, -0.2, 0.3, 1.2, 1.3, 0.5, 1.3, 0.15, 3.0, 0.035)
 
 
-def _arm_raise(t: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _arm_raise(t: np.ndarray, tau: np.ndarray, rng: np.random.Generator) -> _Motion:
     a = np.sin(2 * np.pi * t / 3.0)
     p = np.zeros((len(t), 24, 3))
     p[:, 1, 2], p[:, 2, 2] = 0.12, -0.12
@@ -619,10 +625,10 @@ def _arm_raise(t: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.
     bend = 0.2 * (1 - np.cos(2 * np.pi * t / 3.0)) / 2
     p[:, 18, 1], p[:, 19, 1] = -bend, bend
     p[:, 15, 0] = -0.1 * np.maximum(a, 0)
-    return p, np.zeros((len(t), 3))
+    return p, np.zeros((len(t), 3)), None
 
 
-def _squat(t: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _squat(t: np.ndarray, tau: np.ndarray, rng: np.random.Generator) -> _Motion:
     s = 0.5 - 0.5 * np.cos(2 * np.pi * t / 3.2)
     hip, shin = -1.45 * s, 0.55 * s            # thigh and shin angles about X
     p = np.zeros((len(t), 24, 3))
@@ -636,10 +642,10 @@ def _squat(t: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndar
     thigh, shank = 0.40 * math.cos(0.2), 0.42 * math.cos(0.2)
     drop = thigh * (1 - np.cos(hip)) + shank * (1 - np.cos(shin))
     back = thigh * np.sin(hip) + shank * np.sin(shin)  # keep the feet under the body
-    return p, np.stack([0 * s, -drop, back], -1)
+    return p, np.stack([0 * s, -drop, back], -1), None
 
 
-def _twist(t: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _twist(t: np.ndarray, tau: np.ndarray, rng: np.random.Generator) -> _Motion:
     a = np.sin(2 * np.pi * t / 2.5)
     p = np.zeros((len(t), 24, 3))
     p[:, 1, 2], p[:, 2, 2] = 0.2, -0.2
@@ -648,10 +654,10 @@ def _twist(t: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndar
         p[:, j, 1] = 0.2 * a
     p[:, 12, 1] = 0.1 * a
     _arms(p, np.full(len(t), 1.0), 0.0 * a, np.full(len(t), 0.5))
-    return p, np.zeros((len(t), 3))
+    return p, np.zeros((len(t), 3)), None
 
 
-def _random(t: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _random(t: np.ndarray, tau: np.ndarray, rng: np.random.Generator) -> _Motion:
     """Smooth random trajectories: keys every ~0.8 s uniform in 55% of each joint's range,
     joined by monotone cubic (PCHIP) interpolation, which never leaves the keys' range."""
     from scipy.interpolate import PchipInterpolator
@@ -663,9 +669,9 @@ def _random(t: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.nda
     key_t = np.linspace(0.0, span, n_keys)
     keys = mid + 0.55 * half * rng.uniform(-1.0, 1.0, size=(n_keys, 24, 3))
     if len(t) == 1:
-        return keys[:1], np.zeros((1, 3))
+        return keys[:1], np.zeros((1, 3)), None
     p = PchipInterpolator(key_t, keys, axis=0)(t)
-    return np.clip(p, lo, hi), np.zeros((len(t), 3))
+    return np.clip(p, lo, hi), np.zeros((len(t), 3)), None
 
 
 _MOTIONS = MappingProxyType({"walk": _walk, "run": _run, "arm_raise": _arm_raise,
@@ -693,13 +699,16 @@ def procedural_motion(name: str, frames: int, fps: float = 30.0, seed: int = 0) 
     frames = int(frames)
     t = np.arange(frames, dtype=np.float64) / fps
     rng = np.random.default_rng(seed)
-    aa, tr = _MOTIONS[name](t, rng)
     ramp = min(1.0, t[-1] / 3.0)
     s = _smoothstep(t / ramp) if ramp > 0 else np.zeros_like(t)
+    # eased time: the integral of the ease-in s, so forward progression accelerates smoothly
+    x = np.clip(t / ramp, 0.0, 1.0) if ramp > 0 else np.zeros_like(t)
+    tau = ramp * (x**3 - x**4 / 2) + np.maximum(t - ramp, 0.0)
+    aa, tr, prog = _MOTIONS[name](t, tau, rng)
     canon = np.broadcast_to(canonical_pose().numpy().astype(np.float64).reshape(24, 3),
                             aa.shape)
     aa = slerp_axis_angle(canon, aa, s[:, None])
-    tr = tr * s[:, None]
+    tr = tr * s[:, None] + (0.0 if prog is None else prog)
     if name == "random":
         aa = np.clip(aa, *joint_limits())
     return PoseSequence(aa.reshape(frames, 72), tr, fps, "y", f"builtin:{name}", None, None,

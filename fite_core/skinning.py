@@ -68,10 +68,10 @@ class DiffusedFieldConfig:
         box_scale: cube side / largest extent of the canonical body (DESIGN.md: 1.1).
         gradient_mode: ``"ls"`` (least-squares tangent gradient, exact for linear data) or
             ``"mean"`` (Eq. (3) literally); see :func:`surface_gradients`.
-        coarsest: resolution of the coarsest level of the coarse-to-fine solve.
-        coarse_iters: CG iterations on the coarsest level.
-        fine_iters: CG iterations on each finer level (warm-started).
-        tol: relative residual at which a level stops early.
+        max_iter: multigrid-preconditioned CG iterations at most.
+        tol: relative residual (worst channel) at which CG stops.
+        coarsest: the multigrid's coarsest grid has fewer than 2x this many nodes per axis.
+        smoother_degree: Chebyshev smoothing sweeps per V-cycle side.
         channel_chunk: channels solved together; 0 = choose from the resolution (memory).
         storage: ``"float32"`` or ``"float16"`` grid in the saved file.
     """
@@ -82,10 +82,10 @@ class DiffusedFieldConfig:
     lambda_reg: float = 1.0
     box_scale: float = 1.1
     gradient_mode: str = "ls"
-    coarsest: int = 16
-    coarse_iters: int = 300
-    fine_iters: int = 40
-    tol: float = 1e-5
+    max_iter: int = 40
+    tol: float = 1e-4
+    coarsest: int = 10
+    smoother_degree: int = 3
     channel_chunk: int = 0
     storage: str = "float32"
 
@@ -98,7 +98,9 @@ class DiffusedFieldConfig:
             ("box_scale", self.box_scale >= 1.0, ">= 1", self.box_scale),
             ("gradient_mode", self.gradient_mode in ("ls", "mean"), "'ls' or 'mean'",
              self.gradient_mode),
-            ("coarsest", self.coarsest >= 4, ">= 4", self.coarsest),
+            ("coarsest", 4 <= self.coarsest <= 16, "4..16", self.coarsest),
+            ("max_iter", self.max_iter >= 1, ">= 1", self.max_iter),
+            ("smoother_degree", self.smoother_degree >= 1, ">= 1", self.smoother_degree),
             ("storage", self.storage in ("float32", "float16"), "'float32' or 'float16'",
              self.storage),
         ]
@@ -412,8 +414,7 @@ def build_diffused_field(
     grads = surface_gradients(canon, body.faces, body.weights, config.gradient_mode)
     grid = GridSpec.around(canon, config.resolution, config.box_scale)
     chunk = config.chunk()
-    total = total_iterations(config.resolution, config.coarsest, config.coarse_iters,
-                             config.fine_iters, NUM_JOINTS, chunk)
+    total = total_iterations(config.max_iter, NUM_JOINTS, chunk)
     ticks: Iterator[int] | None = None
     if progress:
         from fite_core.cli.common import progress as progress_bar
@@ -427,8 +428,8 @@ def build_diffused_field(
 
     values, stats = solve_field(
         grid, canon, body.weights, grads, config.lambda_p, config.lambda_g, config.lambda_reg,
-        coarsest=config.coarsest, coarse_iters=config.coarse_iters,
-        fine_iters=config.fine_iters, tol=config.tol, channel_chunk=chunk,
+        max_iter=config.max_iter, tol=config.tol, coarsest=config.coarsest,
+        smoother_degree=config.smoother_degree, channel_chunk=chunk,
         on_iter=on_iter if ticks is not None else None)
     if ticks is not None:
         for _ in ticks:  # finish (and close) the bar
@@ -439,7 +440,10 @@ def build_diffused_field(
         "body_name": body.name,
         "config": dataclasses.asdict(config),
         "solve_seconds": round(time.perf_counter() - t0, 3),
-        "levels": [list(lv) for lv in stats.levels],
+        "levels": stats.levels,
+        "iterations": stats.iterations,
+        "residual": [float(f"{r:.3g}") for r in stats.residual],
+        "setup_seconds": round(stats.setup_s, 3),
         "threads": torch.get_num_threads(),
     }
     return SkinningField(v, grid, body.fingerprint(), meta=meta)

@@ -335,45 +335,153 @@ class GridOperator:
         return out.reshape(r, r, r, 1)
 
 
-# ---------------------------------------------------------------- solver
+# ---------------------------------------------------------------- multigrid
+
+
+def level_resolutions(resolution: int, coarsest: int = 10) -> list[int]:
+    """Grid sizes from fine to coarse: halving ``(R + 1) // 2`` while the next one is at
+    least ``coarsest`` (so the coarsest level has fewer than ``2 * coarsest`` nodes per
+    axis)."""
+    levels = [int(resolution)]
+    while (levels[-1] + 1) // 2 >= coarsest:
+        levels.append((levels[-1] + 1) // 2)
+    return levels
+
+
+def resample(x: torch.Tensor, resolution: int) -> torch.Tensor:
+    """Trilinear resampling of node values ``[R, R, R, C]`` onto an ``R'`` grid of the same
+    box (node-aligned corners): the prolongation of the multigrid."""
+    t = x.permute(3, 0, 1, 2)[None]
+    y = F.interpolate(t, size=(resolution,) * 3, mode="trilinear", align_corners=True)
+    return y[0].permute(1, 2, 3, 0).contiguous()
+
+
+def restrict(r: torch.Tensor, resolution: int) -> torch.Tensor:
+    """The transpose of :func:`resample` from ``resolution`` to ``r``'s grid, applied to
+    ``r [R, R, R, C]`` -> ``[R', R', R', C]``."""
+    c = r.shape[-1]
+    with torch.enable_grad():
+        x = torch.zeros((resolution,) * 3 + (c,), dtype=r.dtype, requires_grad=True)
+        (g,) = torch.autograd.grad(resample(x, r.shape[0]), x, r)
+    return g
+
+
+class MultigridPreconditioner:
+    """A symmetric V-cycle for :class:`GridOperator` systems.
+
+    Levels are the same energy rediscretised on coarser grids of the same box (so
+    ``A_coarse ~ P^T A P`` with ``P`` trilinear prolongation), Chebyshev smoothing
+    (``degree`` sweeps of ``D^-1 A`` on ``[lambda_max / 30, 1.1 lambda_max]``, before and
+    after), and a dense Cholesky solve on the coarsest grid. Applying it is SPD, so it can
+    precondition CG.
+    """
+
+    def __init__(self, ops: list[GridOperator], degree: int = 3, seed: int = 0) -> None:
+        self.ops = ops
+        self.degree = degree
+        self.inv_diag = [1.0 / op.diagonal() for op in ops]
+        gen = torch.Generator().manual_seed(seed)
+        self.lmax = [self._lambda_max(op, d, gen) for op, d in zip(ops[:-1], self.inv_diag,
+                                                                      strict=False)]
+        coarse = ops[-1]
+        n = coarse.r ** 3
+        eye = torch.eye(n, dtype=torch.float32).reshape(coarse.r, coarse.r, coarse.r, n)
+        dense = coarse.apply(eye).reshape(n, n).double()
+        dense = 0.5 * (dense + dense.T)
+        self.chol = torch.linalg.cholesky(dense)
+
+    @staticmethod
+    def _lambda_max(op: GridOperator, inv_d: torch.Tensor, gen: torch.Generator,
+                    iters: int = 12) -> float:
+        x = torch.rand((op.r,) * 3 + (1,), generator=gen) - 0.5
+        lam = 1.0
+        for _ in range(iters):
+            y = inv_d * op.apply(x)
+            lam = float(y.norm() / x.norm().clamp_min(1e-30))
+            x = y / y.norm().clamp_min(1e-30)
+        return lam
+
+    def _smooth(self, level: int, b: torch.Tensor, x: torch.Tensor | None) -> torch.Tensor:
+        op, inv_d, lmax = self.ops[level], self.inv_diag[level], self.lmax[level]
+        upper, lower = 1.1 * lmax, lmax / 30.0
+        theta, delta = (upper + lower) / 2, (upper - lower) / 2
+        sigma = theta / delta
+        rho = 1.0 / sigma
+        r = b.clone() if x is None else b - op.apply(x)
+        d = inv_d * r / theta
+        x = d.clone() if x is None else x + d
+        for _ in range(self.degree - 1):
+            r -= op.apply(d)
+            rho_new = 1.0 / (2.0 * sigma - rho)
+            d = (rho_new * rho) * d + (2.0 * rho_new / delta) * (inv_d * r)
+            rho = rho_new
+            x += d
+        return x
+
+    def _coarse_solve(self, b: torch.Tensor) -> torch.Tensor:
+        r = self.ops[-1].r
+        c = b.shape[-1]
+        sol = torch.cholesky_solve(b.reshape(-1, c).double(), self.chol)
+        return sol.float().reshape(r, r, r, c)
+
+    def vcycle(self, b: torch.Tensor, level: int = 0) -> torch.Tensor:
+        """Approximately solve ``A_level x = b`` (``b [R, R, R, C]``)."""
+        if level == len(self.ops) - 1:
+            return self._coarse_solve(b)
+        op = self.ops[level]
+        x = self._smooth(level, b, None)
+        r = b - op.apply(x)
+        rc = restrict(r, self.ops[level + 1].r)
+        del r
+        x += resample(self.vcycle(rc, level + 1), op.r)
+        return self._smooth(level, b, x)
+
+    def __call__(self, r: torch.Tensor) -> torch.Tensor:
+        return self.vcycle(r, 0)
 
 
 def pcg(
     op: GridOperator,
     b: torch.Tensor,
     x0: torch.Tensor,
+    precond: Callable[[torch.Tensor], torch.Tensor],
     max_iter: int,
     tol: float,
     on_iter: Callable[[int, float], None] | None = None,
 ) -> tuple[torch.Tensor, int, float]:
-    """Jacobi-preconditioned CG for every channel at once (one step length per channel).
+    """Preconditioned CG for every channel at once (one step length per channel).
 
     ``b, x0 [R, R, R, C]``; stops when every channel's residual norm is below ``tol`` times
-    its right-hand side norm or after ``max_iter`` iterations. Returns ``(x, iterations,
-    worst relative residual)``.
+    its right-hand side norm, or after ``max_iter`` iterations. Polak-Ribiere ``beta`` (safe
+    with a slightly inexact preconditioner). Returns ``(x, iterations, worst relative
+    residual)``.
     """
     c = b.shape[-1]
-    inv_d = 1.0 / op.diagonal()
+
+    def dot(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        return (u * v).reshape(-1, c).sum(0)
+
     x = x0.clone()
     r = b - op.apply(x)
     bnorm = b.reshape(-1, c).norm(dim=0).clamp_min(1e-30)
-    z = r * inv_d
+    z = precond(r)
     p = z.clone()
-    rz = (r * z).reshape(-1, c).sum(0)
+    rz = dot(r, z)
     rel = float((r.reshape(-1, c).norm(dim=0) / bnorm).max())
     it = 0
     while it < max_iter and rel > tol:
         ap = op.apply(p)
-        pap = (p * ap).reshape(-1, c).sum(0)
+        pap = dot(p, ap)
         alpha = torch.where(pap > 0, rz / pap.clamp_min(1e-30), torch.zeros_like(rz))
         x.add_(p * alpha)
         r.sub_(ap * alpha)
         del ap
-        z = r * inv_d
-        rz_new = (r * z).reshape(-1, c).sum(0)
-        beta = torch.where(rz > 0, rz_new / rz.clamp_min(1e-30), torch.zeros_like(rz))
-        p = z + p * beta
-        rz = rz_new
+        z_new = precond(r)
+        rz_new = dot(r, z_new)
+        beta = torch.where(rz > 0, (rz_new - dot(r, z)) / rz.clamp_min(1e-30),
+                           torch.zeros_like(rz)).clamp_min(0.0)
+        p = z_new + p * beta
+        z, rz = z_new, rz_new
         it += 1
         rel = float((r.reshape(-1, c).norm(dim=0) / bnorm).max())
         if on_iter is not None:
@@ -381,27 +489,15 @@ def pcg(
     return x, it, rel
 
 
-def level_resolutions(resolution: int, coarsest: int) -> list[int]:
-    """Grid sizes from coarse to fine: halving from ``resolution`` while above ``coarsest``."""
-    levels = [int(resolution)]
-    while (levels[-1] + 1) // 2 >= coarsest:
-        levels.append((levels[-1] + 1) // 2)
-    return levels[::-1]
-
-
-def resample(x: torch.Tensor, resolution: int) -> torch.Tensor:
-    """Trilinear resampling of node values ``[R, R, R, C]`` onto an ``R'`` grid of the same
-    box (node-aligned corners)."""
-    t = x.permute(3, 0, 1, 2)[None]
-    y = F.interpolate(t, size=(resolution,) * 3, mode="trilinear", align_corners=True)
-    return y[0].permute(1, 2, 3, 0).contiguous()
-
-
 @dataclasses.dataclass
 class SolveStats:
-    """What one coarse-to-fine solve did: per level ``(resolution, iterations, residual)``."""
+    """What one solve did: CG ``iterations`` and final worst relative ``residual`` per
+    channel chunk, the multigrid ``levels`` (resolutions) and ``setup_s`` (seconds)."""
 
-    levels: list[tuple[int, int, float]] = dataclasses.field(default_factory=list)
+    levels: list[int] = dataclasses.field(default_factory=list)
+    iterations: list[int] = dataclasses.field(default_factory=list)
+    residual: list[float] = dataclasses.field(default_factory=list)
+    setup_s: float = 0.0
 
 
 def solve_field(
@@ -412,62 +508,59 @@ def solve_field(
     lambda_p: float,
     lambda_g: float,
     lambda_reg: float,
-    coarsest: int = 24,
-    coarse_iters: int = 400,
-    fine_iters: int = 60,
-    tol: float = 1e-5,
+    max_iter: int = 40,
+    tol: float = 1e-4,
+    coarsest: int = 10,
+    smoother_degree: int = 3,
     channel_chunk: int = 24,
     on_iter: Callable[[int], None] | None = None,
 ) -> tuple[np.ndarray, SolveStats]:
-    """Solve Eq. (4) for all channels, coarse to fine.
+    """Solve Eq. (4) for all channels: multigrid-preconditioned CG.
 
     Args:
-        grid: the target grid (its resolution is the finest level).
+        grid: the grid (its resolution is the finest level).
         points: constraint positions ``[V, 3]`` (the canonical body vertices).
         values: ``[V, C]`` target values; grads: ``[V, C, 3]`` target gradients.
-        coarsest: the coarsest level's resolution (solved with up to ``coarse_iters``).
-        fine_iters: CG iterations at each finer level (warm-started).
-        tol: relative residual at which a level stops early.
+        max_iter: CG iterations at most (each one V-cycle).
+        tol: relative residual (worst channel) at which CG stops.
+        coarsest: see :func:`level_resolutions`.
+        smoother_degree: Chebyshev sweeps before and after each coarse correction.
         channel_chunk: channels solved together (memory ~ 12 x chunk x R^3 x 4 bytes).
         on_iter: called with the number of CG iterations just done (for progress bars).
 
     Returns: ``(X [R, R, R, C] float32 node values, stats)``.
     """
+    import time
+
+    t0 = time.perf_counter()
     values_t = torch.as_tensor(np.asarray(values, dtype=np.float32))
     grads_t = torch.as_tensor(np.asarray(grads, dtype=np.float32))
     c_total = values_t.shape[1]
     levels = level_resolutions(grid.resolution, coarsest)
-    ops = {r: GridOperator(grid.with_resolution(r), points, lambda_p, lambda_g, lambda_reg)
-           for r in levels}
+    ops = [GridOperator(grid.with_resolution(r), points, lambda_p, lambda_g, lambda_reg)
+           for r in levels]
+    mg = MultigridPreconditioner(ops, degree=smoother_degree)
+    stats = SolveStats(levels=levels, setup_s=time.perf_counter() - t0)
     out = np.empty((grid.resolution,) * 3 + (c_total,), np.float32)
-    stats = SolveStats()
     chunk = max(1, int(channel_chunk))
     for c0 in range(0, c_total, chunk):
         cs = slice(c0, min(c_total, c0 + chunk))
-        x = None
-        for li, r in enumerate(levels):
-            op = ops[r]
-            b = op.rhs(values_t[:, cs], grads_t[:, cs])
-            x0 = torch.zeros_like(b) if x is None else resample(x, r)
-            iters = coarse_iters if li == 0 else fine_iters
+        b = ops[0].rhs(values_t[:, cs], grads_t[:, cs])
 
-            def cb(it: int, rel: float) -> None:
-                if on_iter is not None:
-                    on_iter(1)
+        def cb(it: int, rel: float) -> None:
+            if on_iter is not None:
+                on_iter(1)
 
-            x, n_it, rel = pcg(op, b, x0, iters, tol, cb)
-            if on_iter is not None and n_it < iters:
-                on_iter(iters - n_it)
-            if c0 == 0:
-                stats.levels.append((r, n_it, rel))
-            del b, x0
+        x, n_it, rel = pcg(ops[0], b, torch.zeros_like(b), mg, max_iter, tol, cb)
+        if on_iter is not None and n_it < max_iter:
+            on_iter(max_iter - n_it)
+        stats.iterations.append(n_it)
+        stats.residual.append(rel)
         out[..., cs] = x.numpy()
+        del b, x
     return out, stats
 
 
-def total_iterations(resolution: int, coarsest: int, coarse_iters: int, fine_iters: int,
-                     channels: int, channel_chunk: int) -> int:
+def total_iterations(max_iter: int, channels: int, channel_chunk: int) -> int:
     """The number of CG iterations :func:`solve_field` budgets (for a progress total)."""
-    levels = level_resolutions(resolution, coarsest)
-    per_chunk = coarse_iters + fine_iters * (len(levels) - 1)
-    return per_chunk * math.ceil(channels / max(1, channel_chunk))
+    return max_iter * math.ceil(channels / max(1, channel_chunk))

@@ -61,6 +61,9 @@ def body_from_arrays(data: dict, path: str | Path) -> BodyModel:
 
 def load_body_npz(path: str | Path) -> BodyModel:
     """Read a body ``.npz`` (the project's own or SMPL's ``.npz`` variant)."""
+    from fite_core.motion import require_zip
+
+    require_zip(Path(path))  # a text file renamed .npz is reported as such
     return body_from_arrays(load_npz(path), path)
 
 

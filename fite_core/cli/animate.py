@@ -84,12 +84,12 @@ def animate(run: Path, motion: str, out: Path, formats: tuple[str, ...], mesh: b
         written.append(str(out / "animation.npz"))
     if "pc2" in formats:
         write_pc2(out / "points.pc2", pts, start=0.0, sample_rate=1.0)
-        write_ply(out / "points_rest.ply", pts[0], nrm[0])
-        written += [str(out / "points.pc2"), str(out / "points_rest.ply")]
+        write_ply(out / "rest_points.ply", pts[0], nrm[0])
+        written += [str(out / "points.pc2"), str(out / "rest_points.ply")]
         if mverts is not None:
             write_pc2(out / "mesh.pc2", mverts, start=0.0, sample_rate=1.0)
-            write_ply(out / "mesh_rest.ply", mverts[0], faces=faces)
-            written += [str(out / "mesh.pc2"), str(out / "mesh_rest.ply")]
+            write_ply(out / "rest_mesh.ply", mverts[0], faces=faces)
+            written += [str(out / "mesh.pc2"), str(out / "rest_mesh.ply")]
     return {"run": str(run), "motion": seq.source, "frames": int(len(pts)),
             "points": int(pts.shape[1]), "fps": float(seq.fps),
             "mesh_vertices": int(mverts.shape[1]) if mverts is not None else 0,

@@ -223,6 +223,7 @@ def _bench(args: argparse.Namespace) -> int:
                     "points_per_s": round(len(p.points) / dt, 1),
                     "solves_per_s": round(len(p.points) * len(bones) / dt, 1),
                     "valid_fraction": round(float(c.valid.any(1).float().mean()), 4),
+                    "roots_per_point": round(float(c.valid.sum(1).float().mean()), 3),
                     "steps": c.steps})
     # training iterations/s: cached correspondences vs a search every iteration
     cached = []

@@ -1,0 +1,679 @@
+"""The paper's comparisons (Tables S1/S3/S5; DESIGN.md section 9): variants, training, tables.
+
+Variants, each made by the same stage-one and stage-two trainers with one switch:
+
+- ``FITE``: stage one with the diffused skinning field, stage two on its template.
+- ``FITE-NS``: the nearest-body-point field (``fite_core.skinning.NearestPointField``) in
+  stage one and for the template's weights.
+- ``FITE-LS``: stage one with a skinning network learned jointly, as SNARF
+  (``fite_core.learned_skinning``); the template's weights come from that network.
+- ``POP+PPE``: stage two on the minimal body as the template
+  (``fite_core.template.template_from_body``): FITE minus the learned template.
+- ``LBS``: FITE's template posed by linear blend skinning alone (no stage two).
+
+A report folder holds ``runs/<subject>/<variant-dir>/`` (``template_run/``, ``template.npz``,
+``avatar_run/``; LBS reuses FITE's template), ``fields/`` (diffused fields, one per body and
+resolution), ``results.md``, ``results.json`` and ``plots/``. Runs found there are reused
+(resumed when unfinished).
+
+Metrics per test frame: ``fite_core.metrics.point_metrics`` of the model's points and normals
+against the frame's ``scan_pc``/``scan_n`` (distances over the scan's bounding-box diagonal),
+and ``uniformity_cv`` of the model's points; averaged per (variant, outfit, split kind).
+The test split holds interpolation and extrapolation frames: ``splits.toml`` of the subject
+(written by the synthetic generator) says which.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+import time
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fite_core.errors import FiteError
+from fite_core.fileio import read_toml, save_config, write_text_atomic
+
+VARIANTS: tuple[str, ...] = ("POP+PPE", "FITE-LS", "FITE-NS", "FITE", "LBS")
+"""Table S5's rows (POP with UV encoding is not reproduced) plus the LBS baseline."""
+VARIANT_DIRS: dict[str, str] = {"POP+PPE": "pop_ppe", "FITE-LS": "fite_ls",
+                                "FITE-NS": "fite_ns", "FITE": "fite", "LBS": "lbs"}
+SPLIT_KINDS: tuple[str, ...] = ("interpolation", "extrapolation")
+SPLITS_FILE = "splits.toml"
+D_CHAM_SCALE = 1e5
+FIELD_RESOLUTION: dict[str, int] = {"tiny": 16, "cpu": 128, "paper": 256}
+"""Diffused-field grid per profile (the reference's is 256^3)."""
+ROW_KEYS: tuple[str, ...] = ("variant", "outfit", "split", "d_cham", "s_cos", "uniformity_cv",
+                             "frames")
+
+
+@dataclasses.dataclass
+class EvalConfig:
+    """How ``fite eval`` trains and evaluates (saved as ``REPORT_DIR/eval.toml``).
+
+    ``profile`` picks every trainer's profile (``tiny``, ``cpu``, ``paper``); ``split`` the
+    subjects' folder evaluated (``test`` holds interpolation and extrapolation frames);
+    ``max_frames`` caps the frames per (outfit, split kind), 0 = all; ``field_resolution``
+    0 = :data:`FIELD_RESOLUTION` of the profile.
+    """
+
+    profile: str = "cpu"
+    split: str = "test"
+    variants: tuple = VARIANTS
+    max_frames: int = 0
+    field_resolution: int = 0
+    seed: int = 0
+
+
+def parse_variants(text: str | Sequence[str]) -> list[str]:
+    """``"all"`` or a comma list of variant names (case-insensitive; directory names such as
+    ``fite_ns`` work too) -> names in :data:`VARIANTS` order."""
+    items = [t.strip() for t in (text.split(",") if isinstance(text, str) else text)]
+    items = [t for t in items if t]
+    if not items or any(t.lower() == "all" for t in items):
+        return list(VARIANTS)
+    lookup = {v.lower(): v for v in VARIANTS}
+    lookup.update({d: v for v, d in VARIANT_DIRS.items()})
+    chosen = set()
+    for t in items:
+        key = t.lower()
+        if key not in lookup:
+            raise FiteError("unknown variant", field="--variants",
+                            expected=f"'all' or some of {list(VARIANTS)}", found=repr(t))
+        chosen.add(lookup[key])
+    return [v for v in VARIANTS if v in chosen]
+
+
+# ----------------------------------------------------------------------------- splits
+
+
+def frame_kinds(subject: Any, split: str = "test") -> tuple[dict[str, str], str]:
+    """Which frames of ``split`` are interpolation and which extrapolation.
+
+    Returns ``({frame stem: kind}, source)``. Read from ``<subject>/splits.toml`` (lists
+    ``interpolation`` and ``extrapolation`` of frame stems), else from ``subject.toml``'s notes
+    ("held out a,b": frames named ``<motion>_NNNN`` of those motions are extrapolation), else
+    every frame is ``interpolation`` (``source`` says which rule applied). For ``split``
+    ``train`` every frame is of kind ``train``.
+    """
+    stems = [p.stem for p in subject.frame_paths(split)]
+    if split != "test":
+        return {s: split for s in stems}, "split"
+    path = Path(subject.root) / SPLITS_FILE
+    if path.exists():
+        data = read_toml(path)
+        listed: dict[str, str] = {}
+        for kind in SPLIT_KINDS:
+            names = data.get(kind, [])
+            if not isinstance(names, list):
+                raise FiteError("wrong type", path=path, field=kind,
+                                expected="a list of frame names", found=type(names).__name__)
+            for n in names:
+                listed[Path(str(n)).stem] = kind
+        missing = [s for s in stems if s not in listed]
+        if missing:
+            raise FiteError("test frames missing from the split file", path=path,
+                            field="interpolation/extrapolation",
+                            expected="every test frame listed", found=f"{missing[:5]} ...")
+        return {s: listed[s] for s in stems}, str(path)
+    m = re.search(r"held out ([A-Za-z0-9_,\- ]+)", subject.info.notes or "")
+    if m:
+        held = {h.strip() for h in m.group(1).split(",") if h.strip()}
+        return ({s: "extrapolation" if s.rsplit("_", 1)[0] in held else "interpolation"
+                 for s in stems}, "subject.toml notes")
+    return {s: "interpolation" for s in stems}, "none (all test frames taken as interpolation)"
+
+
+# ----------------------------------------------------------------------------- runs
+
+
+@dataclasses.dataclass
+class VariantRun:
+    """Where a variant's artefacts for one subject live.
+
+    ``root``: ``runs/<subject>/<variant-dir>``; ``template``: the clothed template ``.npz``
+    (LBS: FITE's); ``template_run``: stage one's run (None for POP+PPE); ``avatar_run``: stage
+    two's run (None for LBS).
+    """
+
+    variant: str
+    subject: str
+    root: Path
+    template: Path
+    template_run: Path | None
+    avatar_run: Path | None
+
+
+def variant_run(report_dir: str | Path, subject_name: str, variant: str) -> VariantRun:
+    """The paths of ``variant`` for ``subject_name`` in a report folder."""
+    if variant not in VARIANT_DIRS:
+        raise FiteError("unknown variant", field="variant", expected=str(list(VARIANTS)),
+                        found=repr(variant))
+    base = Path(report_dir) / "runs" / subject_name
+    root = base / VARIANT_DIRS[variant]
+    if variant == "LBS":
+        fite = base / VARIANT_DIRS["FITE"]
+        return VariantRun(variant, subject_name, root, fite / "template.npz",
+                          fite / "template_run", None)
+    return VariantRun(variant, subject_name, root, root / "template.npz",
+                      None if variant == "POP+PPE" else root / "template_run",
+                      root / "avatar_run")
+
+
+def run_finished(run_dir: Path | None) -> bool:
+    """A run folder whose ``log.jsonl`` ends with ``{"event": "done"}`` at its total and that
+    holds ``checkpoint.pt``."""
+    if run_dir is None:
+        return False
+    log = run_dir / "log.jsonl"
+    if not (run_dir / "checkpoint.pt").exists() or not log.exists():
+        return False
+    last = None
+    for line in log.read_text("utf-8").splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        last = rec
+    return bool(last and last.get("event") == "done"
+                and int(last.get("step", -1)) >= int(last.get("total", 0)))
+
+
+def diffused_field_path(report_dir: str | Path, body: Any, resolution: int,
+                        progress: bool = True) -> Path:
+    """``REPORT_DIR/fields/<body>-<R>.npz``, built on first use (shared by the subjects of a
+    body)."""
+    from fite_core.skinning import DiffusedFieldConfig, build_diffused_field
+
+    path = Path(report_dir) / "fields" / f"{body.fingerprint()}-{resolution}.npz"
+    if not path.exists():
+        coarsest = min(16, max(4, resolution // 2))
+        field = build_diffused_field(body, DiffusedFieldConfig(resolution=resolution,
+                                                               coarsest=coarsest),
+                                     progress=progress)
+        field.save(path)
+    return path
+
+
+def _template_config(profile: str) -> Any:
+    from fite_core.implicit_train import profile_config
+
+    return profile_config(profile)
+
+
+def _avatar_config(profile: str) -> Any:
+    from fite_core.avatar import profile_config
+
+    return profile_config(profile)
+
+
+def prepare_template(subject_dir: str | Path, variant: str, report_dir: str | Path,
+                     config: EvalConfig, progress: bool = True) -> Path:
+    """Train stage one of ``variant`` (or build POP+PPE's body template) unless done, and
+    extract its template. Returns the template path."""
+    from fite_core.extract import extract_run
+    from fite_core.scans import open_subject
+
+    subject = open_subject(subject_dir)
+    vr = variant_run(report_dir, subject.info.name, variant)
+    if variant == "LBS":
+        return prepare_template(subject_dir, "FITE", report_dir, config, progress)
+    if vr.template.exists():
+        return vr.template
+    body = subject.load_body()
+    vr.root.mkdir(parents=True, exist_ok=True)
+    tcfg = _template_config(config.profile)
+    if variant == "POP+PPE":
+        from fite_core.template import template_from_body
+
+        tpl = template_from_body(body, tcfg.n_points, seed=config.seed)
+        tpl.meta.update({"variant": variant})
+        tpl.save(vr.template)
+        return vr.template
+    assert vr.template_run is not None
+    if variant == "FITE-LS":
+        from fite_core.learned_skinning import (
+            load_learned_field,
+            ls_profile_config,
+            train_template_ls,
+        )
+
+        if not run_finished(vr.template_run):
+            train_template_ls(subject.root, vr.template_run, tcfg,
+                              ls_profile_config(config.profile), progress=progress)
+        field: Any = load_learned_field(vr.template_run, body=body)
+    else:
+        from fite_core.implicit_train import train_template
+
+        if variant == "FITE-NS":
+            from fite_core.skinning import NearestPointField
+
+            field = NearestPointField(body)
+            if not run_finished(vr.template_run):
+                train_template(subject.root, vr.template_run, tcfg, field=field,
+                               progress=progress)
+        else:
+            from fite_core.skinning import SkinningField
+
+            res = config.field_resolution or FIELD_RESOLUTION.get(config.profile, 128)
+            fpath = diffused_field_path(report_dir, body, res, progress)
+            if not run_finished(vr.template_run):
+                train_template(subject.root, vr.template_run, tcfg, field_path=fpath,
+                               progress=progress)
+            field = SkinningField.load(fpath, body=body)
+    tpl, _ = extract_run(vr.template_run, vr.template, field=field)
+    return vr.template
+
+
+def prepare_avatar(subject_dir: str | Path, variant: str, report_dir: str | Path,
+                   config: EvalConfig, progress: bool = True) -> Path | None:
+    """Train stage two of ``variant`` on its template unless done (None for LBS)."""
+    from fite_core.avatar_train import train_avatar
+    from fite_core.scans import open_subject
+
+    template = prepare_template(subject_dir, variant, report_dir, config, progress)
+    if variant == "LBS":
+        return None
+    subject = open_subject(subject_dir)
+    vr = variant_run(report_dir, subject.info.name, variant)
+    assert vr.avatar_run is not None
+    if not run_finished(vr.avatar_run):
+        train_avatar([subject.root], [template], vr.avatar_run, _avatar_config(config.profile),
+                     progress=progress)
+    return vr.avatar_run
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def lbs_pose_points(template: Any, index: np.ndarray, poses: np.ndarray, transl: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The template's points ``index [N]`` posed by LBS with their own weights.
+
+    ``poses [T, 72]``, ``transl [T, 3]`` -> ``(points [T, N, 3], normals [T, N, 3])``.
+    """
+    from fite_core.lbs import relative_transforms
+
+    pts = torch.as_tensor(np.asarray(template.points, np.float32)[index])
+    nrm = torch.as_tensor(np.asarray(template.normals, np.float32)[index])
+    w = torch.as_tensor(np.asarray(template.point_weights, np.float32)[index])
+    t = relative_transforms(torch.as_tensor(poses, dtype=torch.float32),
+                            torch.as_tensor(np.asarray(template.canonical_pose, np.float32)),
+                            torch.as_tensor(np.asarray(template.body_joints, np.float32)),
+                            np.asarray(template.parents))
+    b = t.shape[0]
+    a = (w @ t.reshape(b, 24, 16)).reshape(b, -1, 4, 4)
+    rot, trn = a[..., :3, :3], a[..., :3, 3]
+    out = (rot @ pts[None, :, :, None])[..., 0] + trn + torch.as_tensor(
+        transl, dtype=torch.float32)[:, None]
+    n = (rot @ nrm[None, :, :, None])[..., 0]
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    return out.numpy(), n.numpy()
+
+
+class VariantModel:
+    """Something that poses a subject for evaluation: ``pose(pose [72], transl [3]) ->
+    (points [N, 3], normals [N, 3])``. Built by :func:`load_variant_model`."""
+
+    def __init__(self, variant: str, avatar: Any = None, template: Any = None,
+                 index: np.ndarray | None = None) -> None:
+        self.variant = variant
+        self.avatar = avatar
+        self.template = template
+        self.index = index
+
+    def pose(self, pose: np.ndarray, transl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = np.asarray(pose, np.float32).reshape(1, 72)
+        t = np.asarray(transl, np.float32).reshape(1, 3)
+        if self.avatar is not None:
+            pts, nrm = self.avatar.pose(p, t)
+        else:
+            pts, nrm = lbs_pose_points(self.template, self.index, p, t)
+        return pts[0], nrm[0]
+
+
+def load_variant_model(report_dir: str | Path, subject_name: str, variant: str,
+                       config: EvalConfig) -> VariantModel:
+    """The trained model of ``variant`` (LBS: FITE's template with as many points as FITE's
+    avatar uses, so point density is the same)."""
+    from fite_core.avatar import Avatar, model_point_index
+    from fite_core.template import ClothedTemplate
+
+    vr = variant_run(report_dir, subject_name, variant)
+    if variant != "LBS":
+        assert vr.avatar_run is not None
+        return VariantModel(variant, avatar=Avatar.load(vr.avatar_run))
+    tpl = ClothedTemplate.load(vr.template)
+    acfg = _avatar_config(config.profile)
+    fite_avatar = variant_run(report_dir, subject_name, "FITE").avatar_run
+    if fite_avatar is not None and (fite_avatar / "config.toml").exists():
+        from fite_core.avatar_train import config_from_run
+
+        acfg = config_from_run(fite_avatar)
+    return VariantModel(variant, template=tpl,
+                        index=model_point_index(tpl, acfg.num_points, acfg.seed))
+
+
+def evaluate_model(model: VariantModel, subject: Any, kinds: dict[str, str],
+                   max_frames: int = 0, progress: bool = True, split: str = "test"
+                   ) -> list[dict[str, Any]]:
+    """Per-frame metrics of one model on a subject's frames of ``split``.
+
+    Returns one dict per frame: ``frame``, ``split`` (kind), ``d_cham`` (x 1e5), ``s_cos``,
+    ``uniformity_cv``. ``max_frames`` (per kind, evenly spaced) 0 = all.
+    """
+    from fite_core.cli.common import progress as bar
+    from fite_core.metrics import point_metrics, uniformity_cv
+
+    paths = subject.frame_paths(split)
+    chosen: list[Path] = []
+    for kind in sorted(set(kinds.values())):
+        ps = [p for p in paths if kinds.get(p.stem) == kind]
+        if max_frames and len(ps) > max_frames:
+            keep = np.linspace(0, len(ps) - 1, max_frames).round().astype(int)
+            ps = [ps[i] for i in sorted(set(keep.tolist()))]
+        chosen.extend(ps)
+    out = []
+    for p in bar(sorted(chosen), f"eval {model.variant} {subject.info.name}",
+                 quiet=not progress):
+        frame = subject.load_frame(p)
+        pts, nrm = model.pose(frame.pose, frame.transl)
+        m = point_metrics(pts, nrm, frame.scan_pc, frame.scan_n)
+        out.append({"frame": p.stem, "split": kinds[p.stem],
+                    "d_cham": m["d_cham"] * D_CHAM_SCALE, "s_cos": m["s_cos"],
+                    "uniformity_cv": uniformity_cv(pts)})
+    return out
+
+
+def aggregate_rows(variant: str, outfit: str, per_frame: Iterable[dict[str, Any]]
+                   ) -> list[dict[str, Any]]:
+    """Means per split kind: rows ``{variant, outfit, split, d_cham, s_cos, uniformity_cv,
+    frames}`` (``d_cham`` already x 1e5 in the frame dicts)."""
+    by_kind: dict[str, list[dict[str, Any]]] = {}
+    for r in per_frame:
+        by_kind.setdefault(r["split"], []).append(r)
+    rows = []
+    for kind in sorted(by_kind, key=lambda k: (SPLIT_KINDS + (k,)).index(k)):
+        rs = by_kind[kind]
+        rows.append({"variant": variant, "outfit": outfit, "split": kind,
+                     "d_cham": float(np.mean([r["d_cham"] for r in rs])),
+                     "s_cos": float(np.mean([r["s_cos"] for r in rs])),
+                     "uniformity_cv": float(np.mean([r["uniformity_cv"] for r in rs])),
+                     "frames": len(rs)})
+    return rows
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def _order(values: Iterable[str], preferred: Sequence[str]) -> list[str]:
+    seen = list(dict.fromkeys(values))
+    return [v for v in preferred if v in seen] + [v for v in seen if v not in preferred]
+
+
+def _fmt(v: Any, digits: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{v:.{digits}f}"
+
+
+def results_tables(rows: Sequence[dict[str, Any]]) -> str:
+    """Markdown tables shaped like Tables S1/S3/S5: per split kind one table, one row per
+    variant, one column pair (``d_cham`` x 1e5, ``S_cos``) per outfit; then the same layout
+    for the point-uniformity CV."""
+    variants = _order((r["variant"] for r in rows), VARIANTS)
+    outfits = _order((r["outfit"] for r in rows), ())
+    kinds = _order((r["split"] for r in rows), SPLIT_KINDS)
+    cell = {(r["variant"], r["outfit"], r["split"]): r for r in rows}
+    lines: list[str] = []
+    for kind in kinds:
+        lines += [f"### {kind.capitalize()} (d_cham x 1e5, lower is better; S_cos, higher is "
+                  "better)", ""]
+        head = "| Method | " + " | ".join(f"{o} d_cham ↓ | {o} S_cos ↑" for o in outfits) + " |"
+        lines += [head, "|---|" + "---:|" * (2 * len(outfits))]
+        for v in variants:
+            vals = []
+            for o in outfits:
+                r = cell.get((v, o, kind))
+                vals += [_fmt(r["d_cham"]) if r else "-", _fmt(r["s_cos"]) if r else "-"]
+            lines.append(f"| {v} | " + " | ".join(vals) + " |")
+        lines.append("")
+    lines += ["### Point uniformity (CV of nearest-neighbour spacing, lower is more even)", ""]
+    cols = [(o, k) for o in outfits for k in kinds]
+    lines += ["| Method | " + " | ".join(f"{o} {k[:6]}." for o, k in cols) + " |",
+              "|---|" + "---:|" * len(cols)]
+    for v in variants:
+        vals = [_fmt(cell[(v, o, k)]["uniformity_cv"]) if (v, o, k) in cell else "-"
+                for o, k in cols]
+        lines.append(f"| {v} | " + " | ".join(vals) + " |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def read_log(path: Path) -> list[dict[str, Any]]:
+    """The step records (with a finite ``loss``) of a run's ``log.jsonl``."""
+    out = []
+    if not path.exists():
+        return out
+    for line in path.read_text("utf-8").splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        loss = rec.get("loss")
+        if "event" in rec or "step" not in rec or not isinstance(loss, int | float):
+            continue
+        if math.isfinite(float(loss)):
+            out.append(rec)
+    return out
+
+
+def plot_bars(rows: Sequence[dict[str, Any]], metric: str, path: Path) -> Path:
+    """A grouped bar chart of ``metric`` (one panel per split kind, groups = outfits, bars =
+    variants), written as PNG (Agg backend)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    variants = _order((r["variant"] for r in rows), VARIANTS)
+    outfits = _order((r["outfit"] for r in rows), ())
+    kinds = _order((r["split"] for r in rows), SPLIT_KINDS)
+    cell = {(r["variant"], r["outfit"], r["split"]): r[metric] for r in rows}
+    fig, axes = plt.subplots(1, len(kinds), figsize=(max(4.0, 1.6 * len(outfits) + 2.5)
+                                                        * len(kinds), 3.6), squeeze=False)
+    width = 0.8 / max(1, len(variants))
+    x = np.arange(len(outfits))
+    for ax, kind in zip(axes[0], kinds, strict=True):
+        for i, v in enumerate(variants):
+            vals = [cell.get((v, o, kind), np.nan) for o in outfits]
+            ax.bar(x + (i - (len(variants) - 1) / 2) * width, vals, width, label=v)
+        ax.set_xticks(x, outfits)
+        ax.set_title(kind)
+        label = {"d_cham": "d_cham x 1e5 (lower is better)",
+                 "s_cos": "S_cos (higher is better)",
+                 "uniformity_cv": "uniformity CV (lower is better)"}.get(metric, metric)
+        ax.set_ylabel(label)
+        if metric == "s_cos":
+            finite = [c for c in cell.values() if np.isfinite(c)]
+            if finite:
+                ax.set_ylim(max(0.0, min(finite) - 0.05), 1.0)
+    axes[0][-1].legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def plot_curves(curves: dict[str, Path], path: Path, title: str) -> Path | None:
+    """Training loss against step of each ``{label: log.jsonl}`` (log scale when positive);
+    None when no log has records."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = {k: read_log(p) for k, p in curves.items()}
+    data = {k: v for k, v in data.items() if v}
+    if not data:
+        return None
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    positive = True
+    for label, recs in data.items():
+        steps = [r["step"] for r in recs]
+        loss = [float(r["loss"]) for r in recs]
+        positive &= min(loss) > 0
+        ax.plot(steps, loss, label=label, lw=1.2)
+    if positive:
+        ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def write_report(out_dir: str | Path, rows: Sequence[dict[str, Any]], command: str,
+                 curves: dict[str, dict[str, Path]] | None = None,
+                 extra: dict[str, Any] | None = None) -> dict[str, Path]:
+    """Write ``results.md``, ``results.json`` and ``plots/`` into ``out_dir``.
+
+    Args:
+        rows: ``{variant, outfit, split, d_cham (x 1e5), s_cos, uniformity_cv[, frames]}``.
+        command: the reproducing command (printed at the top of ``results.md``).
+        curves: ``{stage title: {label: log.jsonl path}}`` training curves to plot.
+        extra: more top-level keys for ``results.json`` (split sources, timings, per-frame).
+
+    Returns: ``{"md", "json", <plot name>: path, ...}``.
+    """
+    out = Path(out_dir)
+    missing = [k for k in ROW_KEYS[:6] for r in rows if k not in r]
+    if missing:
+        raise FiteError("result row lacks a key", field=missing[0],
+                        expected=str(list(ROW_KEYS[:6])), found="missing")
+    paths: dict[str, Path] = {}
+    plots: list[str] = []
+    if rows:
+        for metric in ("d_cham", "s_cos", "uniformity_cv"):
+            p = plot_bars(rows, metric, out / "plots" / f"{metric}.png")
+            paths[metric] = p
+            plots.append(f"![{metric}](plots/{p.name})")
+    for title, logs in (curves or {}).items():
+        slug = re.sub(r"[^a-z0-9]+", "_", title.lower()).strip("_")
+        p = plot_curves(logs, out / "plots" / f"curves_{slug}.png", title)
+        if p is not None:
+            paths[f"curves_{slug}"] = p
+            plots.append(f"![{title}](plots/{p.name})")
+    md = ["# FITE evaluation", "", "Reproduce with:", "", "```", command, "```", "",
+          "d_cham: mean of the two mean squared nearest-neighbour distances, divided by the "
+          "scan's bounding-box diagonal squared, x 1e5; S_cos: mean of the two |mean cosine| "
+          "of matched normals (paper A.4; DESIGN.md section 9). Model points against the "
+          "scan's outer-surface points.", ""]
+    if extra and extra.get("notes"):
+        md += [f"- {n}" for n in extra["notes"]] + [""]
+    md += [results_tables(rows) if rows else "No results.", ""]
+    if plots:
+        md += ["## Plots", ""] + [f"{p}\n" for p in plots]
+    write_text_atomic(out / "results.md", "\n".join(md) + "\n")
+    doc = {"command": command, "rows": [dict(r) for r in rows], **(extra or {})}
+    write_text_atomic(out / "results.json", json.dumps(doc, indent=1, default=_json) + "\n")
+    paths["md"] = out / "results.md"
+    paths["json"] = out / "results.json"
+    return paths
+
+
+def _json(o: Any) -> Any:
+    if isinstance(o, Path):
+        return str(o)
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    raise TypeError(type(o).__name__)
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+def outfit_labels(subjects: Sequence[Any]) -> list[str]:
+    """Column labels: each subject's outfit, or its name when outfits repeat or are empty."""
+    outs = [s.info.outfit or s.info.name for s in subjects]
+    if len(set(outs)) != len(outs):
+        outs = [s.info.name for s in subjects]
+    return outs
+
+
+def run_evaluation(subject_dirs: Sequence[str | Path], out_dir: str | Path, config: EvalConfig,
+                   command: str = "", progress: bool = True) -> dict[str, Any]:
+    """Train what is missing, evaluate every (subject, variant) and write the report.
+
+    Returns ``{"rows", "paths", "timings", "splits"}``.
+    """
+    from fite_core.cli.common import progress as bar
+    from fite_core.scans import open_subject
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    subjects = [open_subject(d) for d in subject_dirs]
+    names = [s.info.name for s in subjects]
+    if len(set(names)) != len(names):
+        raise FiteError("two subjects share a name", field="--subjects",
+                        expected="distinct subject.toml names", found=str(names))
+    variants = list(config.variants)
+    save_config(config, out / "eval.toml")
+    labels = outfit_labels(subjects)
+    timings: dict[str, float] = {}
+    split_sources: dict[str, str] = {}
+    jobs = [(s, v) for s in subjects for v in variants]
+    for subj, variant in bar(jobs, "eval: training", quiet=not progress):
+        t0 = time.perf_counter()
+        prepare_avatar(subj.root, variant, out, config, progress)
+        timings[f"{subj.info.name}/{variant}/train_s"] = round(time.perf_counter() - t0, 2)
+    rows: list[dict[str, Any]] = []
+    per_frame: dict[str, list[dict[str, Any]]] = {}
+    for subj, label in zip(subjects, labels, strict=True):
+        kinds, source = frame_kinds(subj, config.split)
+        split_sources[subj.info.name] = source
+        if not kinds:
+            raise FiteError("no frames to evaluate", path=subj.root / config.split,
+                            expected="*.npz frames", found="none")
+        for variant in variants:
+            t0 = time.perf_counter()
+            model = load_variant_model(out, subj.info.name, variant, config)
+            frames = evaluate_model(model, subj, kinds, config.max_frames, progress,
+                                    config.split)
+            timings[f"{subj.info.name}/{variant}/eval_s"] = round(time.perf_counter() - t0, 2)
+            per_frame[f"{subj.info.name}/{variant}"] = frames
+            rows.extend(aggregate_rows(variant, label, frames))
+    curves: dict[str, dict[str, Path]] = {"Stage one (implicit template)": {},
+                                          "Stage two (point avatar)": {}}
+    for subj, label in zip(subjects, labels, strict=True):
+        for variant in variants:
+            if variant == "LBS":
+                continue
+            vr = variant_run(out, subj.info.name, variant)
+            if vr.template_run is not None:
+                curves["Stage one (implicit template)"][f"{label} {variant}"] = \
+                    vr.template_run / "log.jsonl"
+            if vr.avatar_run is not None:
+                curves["Stage two (point avatar)"][f"{label} {variant}"] = \
+                    vr.avatar_run / "log.jsonl"
+    notes = [f"profile `{config.profile}`, split `{config.split}`; frames per cell in "
+             "results.json"]
+    notes += [f"{n}: split kinds from {src}" for n, src in split_sources.items()]
+    if "LBS" in variants:
+        notes.append("LBS: FITE's template points (as many as FITE's avatar uses) posed by "
+                     "their skinning weights, no stage two")
+    extra = {"profile": config.profile, "split_sources": split_sources, "timings": timings,
+             "notes": notes, "per_frame": per_frame}
+    paths = write_report(out, rows, command, curves, extra)
+    return {"rows": rows, "paths": paths, "timings": timings, "splits": split_sources}
