@@ -78,8 +78,9 @@ class AvatarConfig:
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
     # the best one-subject avatar in about 30 minutes on 2 CPU cores
-    "cpu": {"profile": "cpu", "resolution": 128, "num_points": 6000, "scan_points": 8000,
-            "epochs": 0, "steps": 1200, "checkpoint_every": 100, "log_every": 10},
+    "cpu": {"profile": "cpu", "resolution": 64, "unet_depth": 6, "num_points": 4000,
+            "scan_points": 6000, "epochs": 0, "steps": 1000, "checkpoint_every": 50,
+            "log_every": 10},
     # seconds, for tests and smoke runs
     "tiny": {"profile": "tiny", "resolution": 32, "unet_depth": 5, "unet_width": 4,
              "decoder_width": 32, "num_points": 300, "scan_points": 400, "batch_size": 2,

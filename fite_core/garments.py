@@ -251,6 +251,7 @@ def _offset_surface(body_v: np.ndarray, body_f: np.ndarray, offset: float, cell:
     import igl
     from skimage.measure import marching_cubes
 
+    cell = min(cell, 1.5 * offset + 0.01)  # coarser grids break thin offset shells apart
     lo = lo - 2 * cell
     hi = hi + 2 * cell
     shape = np.maximum(np.ceil((hi - lo) / cell).astype(int) + 1, 3)
