@@ -78,9 +78,11 @@ class AvatarConfig:
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
     # the best one-subject avatar in about 30 minutes on 2 CPU cores
+    # (posmaps 64x64 with 6 downsamplings, 4000 points, larger learning rates for the short
+    # schedule)
     "cpu": {"profile": "cpu", "resolution": 64, "unet_depth": 6, "num_points": 4000,
-            "scan_points": 6000, "epochs": 0, "steps": 1000, "checkpoint_every": 50,
-            "log_every": 10},
+            "scan_points": 6000, "epochs": 0, "steps": 1000, "lr_net": 1e-3, "lr_feat": 1e-3,
+            "checkpoint_every": 20, "log_every": 5},
     # seconds, for tests and smoke runs
     "tiny": {"profile": "tiny", "resolution": 32, "unet_depth": 5, "unet_width": 4,
              "decoder_width": 32, "num_points": 300, "scan_points": 400, "batch_size": 2,
@@ -538,14 +540,18 @@ def bench_avatar(profiles: tuple[str, ...] = ("cpu", "paper"), point_counts: tup
         torch.manual_seed(0)
         nets = make_nets(cfg).to(dev).eval()
         pm_cfg = PosmapConfig(resolution=cfg.resolution)
+        # posmaps: rasterising again for every frame vs the gather (batched over 8 frames)
+        pm_poses = poses[:1].expand(8, -1).contiguous()
         t0 = time.perf_counter()
-        PosmapRenderer(template, pm_cfg)
+        again = PosmapRenderer(template, pm_cfg)
+        again.posmaps(pm_poses[:1])
         raster_s = time.perf_counter() - t0
         st = SubjectState("bench", template, np.arange(template.num_points), pm_cfg, dev)
+        st.renderer.posmaps(pm_poses)
         t0 = time.perf_counter()
         for _ in range(reps):
-            st.renderer.posmaps(poses[:1])
-        gather_s = (time.perf_counter() - t0) / reps
+            st.renderer.posmaps(pm_poses)
+        gather_s = (time.perf_counter() - t0) / reps / len(pm_poses)
         feats_all = torch.randn(st.num_points, GEOM_CHANNELS, device=dev) * 0.01
         for npts in point_counts:
             idx = torch.arange(min(npts, st.num_points), device=dev)

@@ -612,6 +612,20 @@ def outfit_labels(subjects: Sequence[Any]) -> list[str]:
     return outs
 
 
+def check_report_config(out_dir: Path, config: EvalConfig) -> None:
+    """Refuse to reuse a report folder whose runs were trained with other settings (its
+    ``eval.toml`` names another profile, field resolution or seed)."""
+    path = out_dir / "eval.toml"
+    if not path.exists():
+        return
+    old = read_toml(path)
+    for key in ("profile", "field_resolution", "seed"):
+        if key in old and old[key] != getattr(config, key):
+            raise FiteError("the report folder holds runs made with other settings (use "
+                            "another --out)", path=path, field=key, expected=repr(old[key]),
+                            found=repr(getattr(config, key)))
+
+
 def run_evaluation(subject_dirs: Sequence[str | Path], out_dir: str | Path, config: EvalConfig,
                    command: str = "", progress: bool = True) -> dict[str, Any]:
     """Train what is missing, evaluate every (subject, variant) and write the report.
@@ -629,6 +643,7 @@ def run_evaluation(subject_dirs: Sequence[str | Path], out_dir: str | Path, conf
         raise FiteError("two subjects share a name", field="--subjects",
                         expected="distinct subject.toml names", found=str(names))
     variants = list(config.variants)
+    check_report_config(out, config)
     save_config(config, out / "eval.toml")
     labels = outfit_labels(subjects)
     timings: dict[str, float] = {}

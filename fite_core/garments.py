@@ -52,7 +52,7 @@ class GarmentConfig:
     outfit: str = "dress"
     resolution: float = 0.025
     ease: float = 0.015
-    flare: float = 0.1
+    flare: float = 0.08
     smooth_weights: int = 8
 
 
@@ -187,7 +187,7 @@ def _ring_garment(body: BodyModel, cfg: GarmentConfig) -> tuple[np.ndarray, np.n
 
     if cfg.outfit == "dress":
         y_top = armpit - 0.03
-        y_bottom = y_knee - 0.11
+        y_bottom = y_knee - 0.07
     else:  # skirt
         y_top = y_waist
         y_bottom = y_hipj - 0.42 * (y_hipj - y_knee)
@@ -266,10 +266,20 @@ def _offset_surface(body_v: np.ndarray, body_f: np.ndarray, offset: float, cell:
     wn[near] = igl.fast_winding_number(bv, body_f, grid[near].astype(np.float64))
     dist = np.where(wn > 0.5, -dist, dist).reshape(*shape)
     verts, faces, _, _ = marching_cubes(dist, level=offset, spacing=(cell, cell, cell))
-    verts = verts + lo
-    # marching cubes orients normals towards increasing distance = outwards; make faces CCW
-    faces = faces[:, [0, 2, 1]]
-    return verts.astype(np.float64), faces.astype(np.int64)
+    verts = (verts + lo).astype(np.float64)
+    faces = faces.astype(np.int64)
+    # orient faces so their normals point towards increasing distance (outwards)
+    tri = verts[faces]
+    c = tri.mean(1)
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    sel = np.linspace(0, len(faces) - 1, min(len(faces), 500)).astype(int)
+    eps = 0.25 * offset
+    d_out, _, _ = igl.point_mesh_squared_distance(c[sel] + eps * n[sel], bv, body_f)
+    d_in, _, _ = igl.point_mesh_squared_distance(c[sel] - eps * n[sel], bv, body_f)
+    if (d_out > d_in).mean() < 0.5:
+        faces = faces[:, [0, 2, 1]]
+    return verts, faces
 
 
 def clip_mesh(verts: np.ndarray, faces: np.ndarray, g: np.ndarray
@@ -594,8 +604,11 @@ def stand_in_body(cell: float = 0.02) -> BodyModel:
     field = -k * np.log(np.exp(-(d - d.min(1, keepdims=True)) / k).sum(1)) + d.min(1)
     verts, faces, _, _ = marching_cubes(field.reshape(*shape), 0.0, spacing=(cell,) * 3)
     verts = (verts + lo).astype(np.float32)
-    faces = faces[:, [0, 2, 1]].astype(np.int64)
+    faces = faces.astype(np.int64)
     verts, faces = largest_components(verts, faces)
+    tri = verts[faces].astype(np.float64)
+    if np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() < 0:
+        faces = faces[:, [0, 2, 1]]  # outward (positive volume)
     dv = np.stack([seg_dist(verts.astype(np.float64), s) for s in segs], 1)
     logits = -(dv - dv.min(1, keepdims=True)) / 0.012
     ws = np.exp(logits)

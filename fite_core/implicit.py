@@ -194,7 +194,8 @@ class SearchConfig:
     A candidate is valid when its residual ``|LBS(x_c) - x_d|`` (metres) fell below
     ``cvg_thresh``; a search stops early when the residual exceeds ``dvg_thresh``. Candidates
     within ``unique_tol`` metres of an earlier valid candidate of the same point are the same
-    root and are marked invalid (0 keeps them all), so each root is evaluated once.
+    root and are marked invalid (0 keeps them all), so each root is evaluated once. A search
+    goes on until its residual is below ``polish * cvg_thresh`` (or ``max_steps``).
     """
 
     max_steps: int = 50
@@ -202,6 +203,7 @@ class SearchConfig:
     dvg_thresh: float = 1.0
     chunk: int = 100_000
     unique_tol: float = 1e-4
+    polish: float = 0.1
 
 
 @dataclasses.dataclass
@@ -235,7 +237,8 @@ def _broyden(field: WeightField, y: torch.Tensor, x0: torch.Tensor, tfs: torch.T
     j_inv = torch.linalg.inv(torch.where(det_ok[:, None, None], jac, eye))
     res = gx.norm(dim=-1)
     best_x, best_r = x.clone(), res.clone()
-    active = torch.nonzero((res >= cfg.cvg_thresh) & (res < cfg.dvg_thresh))[:, 0]
+    stop = cfg.cvg_thresh * cfg.polish  # iterate a little past the validity threshold
+    active = torch.nonzero((res >= stop) & (res < cfg.dvg_thresh))[:, 0]
     steps = 0
     for _ in range(cfg.max_steps):
         if active.numel() == 0:
@@ -257,7 +260,7 @@ def _broyden(field: WeightField, y: torch.Tensor, x0: torch.Tensor, tfs: torch.T
         better = rn < best_r[active]
         idx = active[better]
         best_x[idx], best_r[idx] = xn[better], rn[better]
-        keep = (rn >= cfg.cvg_thresh) & (rn < cfg.dvg_thresh)
+        keep = (rn >= stop) & (rn < cfg.dvg_thresh)
         active = active[keep]
     return best_x, best_r, steps
 

@@ -149,8 +149,10 @@ PROFILES: dict[str, dict[str, Any]] = {
                   pool_draws=4, lr_decay_start=1.0, checkpoint_every=500, log_every=20,
                   eval_every=1000, eval_frames=16, eval_points=5000, coarse_res=64,
                   low_res=256, high_res=512),
-    # the best template this 2-core machine gives in about 20 minutes of training
-    "cpu": dict(),
+    # the best template this 2-core machine gives in about 20 minutes, preparation included:
+    # 48 frames x 3675 samples searched once, 1500 iterations of 4 frames x 1000 samples
+    "cpu": dict(max_train_frames=48, pool_draws=1, points_per_frame=1000, steps=1500,
+                checkpoint_every=100, eval_every=250, eval_points=1000, threads=2),
     # tests: a few seconds
     "tiny": dict(width=32, depth=4, skip_layer=2, steps=8, batch_frames=2,
                  points_per_frame=128, n_surface=200, n_focus=20, pool_draws=1,

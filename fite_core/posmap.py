@@ -27,7 +27,7 @@ import torch
 
 from fite_core.errors import FiteError
 from fite_core.fileio import atomic_path
-from fite_core.lbs import _as_batch, relative_transforms
+from fite_core.lbs import _as_batch, joint_transforms
 from fite_core.template import ClothedTemplate
 
 VIEW_NAMES: tuple[str, ...] = ("rightfront", "rightback", "leftback", "leftfront")
@@ -177,6 +177,9 @@ class PosmapRenderer:
         self._pix_w = torch.as_tensor(w.astype(np.float32))  # [P,24]
         self._joints = torch.as_tensor(np.asarray(template.body_joints, dtype=np.float32))
         self._canon = torch.as_tensor(np.asarray(template.canonical_pose, dtype=np.float32))
+        self._pix_ph = torch.cat([self._pix_p, torch.ones(len(self._pix_p), 1)], 1)  # [P,4]
+        t_can, _ = joint_transforms(self._canon[None], self._joints, template.parents)
+        self._canon_inv = torch.linalg.inv(t_can[0])  # [24,4,4]
 
     @property
     def resolution(self) -> int:
@@ -209,10 +212,10 @@ class PosmapRenderer:
         poses[:, :3] = 0.0
         dev = poses.device
         b, res = poses.shape[0], self.resolution
-        t = relative_transforms(poses, self._canon.to(dev), self._joints.to(dev),
-                                self.template.parents)  # [B,24,4,4]
-        a = (self._pix_w.to(dev) @ t.reshape(b, 24, 16)).reshape(b, -1, 4, 4)
-        vals = (a[..., :3, :3] @ self._pix_p.to(dev)[None, :, :, None])[..., 0] + a[..., :3, 3]
+        t_pose, _ = joint_transforms(poses, self._joints.to(dev), self.template.parents)
+        t = t_pose @ self._canon_inv.to(dev)  # [B,24,4,4] canonical -> pose
+        a = (self._pix_w.to(dev) @ t[:, :, :3, :].reshape(b, 24, 12)).view(b, -1, 3, 4)
+        vals = (a * self._pix_ph.to(dev)[None, :, None, :]).sum(-1)  # [B,P,3]
         out = torch.zeros(b, 4 * res * res, 3, dtype=vals.dtype, device=dev)
         out[:, self._pix.to(dev)] = vals
         return out.reshape(b, 4, res, res, 3).permute(0, 1, 4, 2, 3).contiguous()

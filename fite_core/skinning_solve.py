@@ -224,6 +224,23 @@ def _diff_t(y: torch.Tensor, dim: int) -> torch.Tensor:
     return F.pad(y, pad_lo) - F.pad(y, pad_hi)
 
 
+def _cl_view(x: torch.Tensor) -> torch.Tensor:
+    """``[R0, R1, R2, C]`` contiguous -> the same memory as a ``channels_last_3d``
+    ``[1, C, R0, R1, R2]`` tensor (strides set explicitly so torch recognises the format)."""
+    r0, r1, r2, c = x.shape
+    x = x.contiguous()
+    return x.as_strided((1, c, r0, r1, r2), (r0 * r1 * r2 * c, 1, r1 * r2 * c, r2 * c, c))
+
+
+def _channels_last_conv(x: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+    """Depthwise 3x3x3 convolution of ``x [R, R, R, C]`` with replicated borders."""
+    xp = F.pad(_cl_view(x), (1, 1, 1, 1, 1, 1), mode="replicate")
+    out = F.conv3d(xp.contiguous(memory_format=torch.channels_last_3d), kernel,
+                   groups=x.shape[-1])
+    out = out.contiguous(memory_format=torch.channels_last_3d)
+    return out[0].permute(1, 2, 3, 0)
+
+
 class GridOperator:
     """The normal-equation operator ``A`` of the discretised Eq. (4) on one grid.
 
@@ -269,14 +286,15 @@ class GridOperator:
     @staticmethod
     def _neumann_laplacian(x: torch.Tensor) -> torch.Tensor:
         """``sum_a D_a^T D_a x`` (first differences ``D_a``): the 7-point Laplacian with
-        Neumann ends, positive semidefinite."""
-        out = torch.zeros_like(x)
-        for dim in range(3):
-            n = x.shape[dim]
-            f = x.narrow(dim, 1, n - 1) - x.narrow(dim, 0, n - 1)
-            out.narrow(dim, 0, n - 1).sub_(f)
-            out.narrow(dim, 1, n - 1).add_(f)
-        return out
+        Neumann ends (positive semidefinite), i.e. ``6 x - sum of the 6 neighbours`` with
+        replicated ghost nodes. ``x [R, R, R, C]`` channels-last is the memory layout of a
+        ``channels_last_3d`` ``[1, C, R, R, R]`` tensor, so this is one depthwise conv3d."""
+        c = x.shape[-1]
+        k = torch.zeros(c, 1, 3, 3, 3, dtype=x.dtype, device=x.device)
+        k[:, 0, 1, 1, 1] = 6.0
+        for d in ((0, 1, 1), (2, 1, 1), (1, 0, 1), (1, 2, 1), (1, 1, 0), (1, 1, 2)):
+            k[:, 0, d[0], d[1], d[2]] = -1.0
+        return _channels_last_conv(x, k)
 
     def _reg(self, x: torch.Tensor) -> torch.Tensor:
         """``sum_a D_aa^T D_aa x + 2 sum_{a<b} D_ab^T D_ab x`` (unscaled Hessian energy).
@@ -385,8 +403,13 @@ class MultigridPreconditioner:
                                                                       strict=False)]
         coarse = ops[-1]
         n = coarse.r ** 3
-        eye = torch.eye(n, dtype=torch.float32).reshape(coarse.r, coarse.r, coarse.r, n)
-        dense = coarse.apply(eye).reshape(n, n).double()
+        cols = []
+        for j0 in range(0, n, 256):  # columns of A in batches (the vertex gather is V x 8 x k)
+            k = min(n, j0 + 256) - j0
+            e = torch.zeros(n, k)
+            e[torch.arange(j0, j0 + k), torch.arange(k)] = 1.0
+            cols.append(coarse.apply(e.reshape(coarse.r, coarse.r, coarse.r, k)).reshape(n, k))
+        dense = torch.cat(cols, 1).double()
         dense = 0.5 * (dense + dense.T)
         self.chol = torch.linalg.cholesky(dense)
 

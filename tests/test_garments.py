@@ -68,6 +68,14 @@ def test_dress_is_long_and_flared(body):
     assert len(g.quads) > 0 and len(g.faces) == 2 * len(g.quads)
 
 
+def test_stand_in_body_is_closed_and_outward(body):
+    cv, joints = canonical_body(body)
+    assert _edge_face_counts(body.faces).min() == 2
+    w = winding_numbers(cv, body.faces, joints[[0, 9, 4]] + np.array([0, 0, 0.0]))
+    assert np.all(w > 0.9)
+    assert np.allclose(body.weights.sum(1), 1.0, atol=1e-5)
+
+
 def test_clip_mesh_cuts_cleanly():
     # a unit square of two triangles, cut at x = 0.25
     v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)

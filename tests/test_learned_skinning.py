@@ -9,6 +9,7 @@ import trimesh
 
 from fite_core.body import SMPL_PARENTS, BodyModel
 from fite_core.errors import FiteError
+from fite_core.lbs import joint_transforms
 from fite_core.learned_skinning import (
     LearnedSkinningConfig,
     LearnedSkinningField,
@@ -19,7 +20,6 @@ from fite_core.learned_skinning import (
     newton_correspondences,
     pretrain_on_body,
 )
-from fite_core.lbs import joint_transforms
 
 JOINTS = np.array([[0.0, 0.0, 0.0]] + [[0.1 * np.sin(k), 0.05 * k - 0.6, 0.02 * np.cos(k)]
                                        for k in range(1, 24)], dtype=np.float64)
@@ -150,3 +150,64 @@ def test_pretrain_fits_body_weights_and_roundtrip(tmp_path):
     (tmp_path / "bad.npz").write_text("not a zip")
     with pytest.raises(FiteError, match="bad.npz"):
         LearnedSkinningField.load(tmp_path / "bad.npz")
+
+
+def make_toy_subject(root, n_train: int = 2):
+    """A procedural body posed with small noise as the 'scans' (numpy only)."""
+    from fite_core.avatar import procedural_body
+    from fite_core.lbs import pose_body
+    from fite_core.scans import ScanFrame, SubjectInfo, write_frame, write_subject_info
+    from fite_core.template import face_normals, sample_mesh_surface
+
+    body = procedural_body(subdivisions=1)
+    body.save_npz(root / "body.npz")
+    write_subject_info(root, SubjectInfo(name="toy", body="body.npz", outfit="toy"))
+    rng = np.random.default_rng(0)
+    for i in range(n_train):
+        pose = np.zeros(72, np.float32)
+        pose[3:] = rng.normal(0, 0.1, 69)
+        v = pose_body(body, pose[None]).vertices[0].numpy()
+        pc, fi, _ = sample_mesh_surface(v, body.faces, 300, seed=i)
+        write_frame(root / "train" / f"walk_{i:04d}.npz",
+                    ScanFrame(f"walk_{i:04d}", pose, np.zeros(3), v, body.faces, pc,
+                              face_normals(v, body.faces)[fi]))
+    return body
+
+
+def test_train_template_ls_updates_the_field_through_correspondences(tmp_path):
+    import json
+
+    from fite_core.extract import extract_run
+    from fite_core.implicit_train import profile_config
+    from fite_core.learned_skinning import (
+        load_learned_field,
+        ls_profile_config,
+        train_template_ls,
+    )
+
+    subj = tmp_path / "subj"
+    body = make_toy_subject(subj)
+    cfg = profile_config("tiny", steps=3, points_per_frame=48, n_surface=80, n_focus=0,
+                         eval_frames=0, low_res=32, high_res=32, n_points=200)
+    # no pretraining and no body term: any change of the field comes from the occupancy loss
+    # through the implicit correspondence gradient
+    ls = ls_profile_config("tiny", pretrain_steps=0, lambda_body=0.0, lr=1e-2)
+    run = tmp_path / "run"
+    res = train_template_ls(subj, run, cfg, ls, progress=False)
+    assert res["step"] == 3
+    lines = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert lines[-1]["event"] == "done" and lines[-1]["step"] == 3
+    assert all(np.isfinite(r["loss"]) for r in lines if "bce" in r)
+    field = load_learned_field(run, body=body)
+    fresh = learned_field_for_body(body, ls)
+    moved = max(float((a - b).abs().max()) for a, b in
+                zip(field.state_dict().values(), fresh.state_dict().values(), strict=True))
+    assert moved > 1e-4
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert set(ckpt) >= {"model", "skinning", "optimizer", "step"} and ckpt["step"] == 3
+    tpl, _ = extract_run(run, tmp_path / "tpl.npz", field=field)
+    assert tpl.point_weights.shape == (200, 24)
+    assert np.allclose(tpl.point_weights.sum(1), 1.0, atol=1e-5)
+    # resuming a finished run trains nothing more
+    again = train_template_ls(subj, run, None, None, progress=False)
+    assert again["step"] == 3

@@ -1,0 +1,286 @@
+"""The main job on the built-in default: the shipped dress avatar, posed in headless Blender.
+
+``run_demo`` loads the default avatar (``fite_core/assets/demo_avatar``), poses it with the
+motion held out of its training (the synthetic subject's extrapolation split), bakes it in
+Blender to a PC2 cache driving a Mesh Cache modifier, saves ``fite_demo.blend`` (plays
+without fite_core), writes PLY frames, renders a frame strip ``preview.png`` with Cycles on
+the CPU, and scores the avatar against the simulated ground truth (``metrics.json``).
+
+``retrain`` rebuilds that avatar from nothing with the project's own commands: cloth
+simulation, skinning field, stage one, extraction, stage two, export.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from collections.abc import Callable
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fite_core.errors import FiteError
+from fite_core.fileio import load_npz, require_array, save_config, save_npz_atomic
+
+DEMO_ASSET = "demo_avatar"
+HOLDOUT_FILE = "holdout.npz"
+RECIPE_FILE = "recipe.toml"
+
+
+@dataclasses.dataclass
+class DemoRecipe:
+    """How the shipped avatar is made (``fite demo --retrain``); saved beside it."""
+
+    outfit: str = "dress"
+    motions: tuple[str, ...] = ("walk", "run", "squat", "twist")
+    holdout: str = "twist"
+    frames: int = 36
+    points: int = 20000
+    seed: int = 0
+    template_profile: str = "cpu"
+    template_points: int = 20000
+    avatar_profile: str = "cpu"
+    holdout_points: int = 8000
+
+
+def default_avatar_dir() -> Path:
+    """Where the shipped default avatar lives (inside the installed fite_core)."""
+    return Path(str(resources.files("fite_core") / "assets" / DEMO_ASSET))
+
+
+# ------------------------------------------------------------------ retraining
+
+
+def _fite(argv: list[str]) -> None:
+    """Run one ``fite`` command in this process; a non-zero status is an error."""
+    from fite_core.cli import main
+
+    print("+ fite " + " ".join(argv), flush=True)
+    rc = main(argv)
+    if rc:
+        raise FiteError(f"step failed with status {rc}: fite {' '.join(argv)}")
+
+
+def export_avatar(run_dir: Path, subject_dir: Path, out_dir: Path, recipe: DemoRecipe) -> None:
+    """Copy what inference needs from a stage-two run (no optimiser state) plus the held-out
+    ground truth (subsampled, float16) into ``out_dir``, atomically replacing it."""
+    import torch
+
+    from fite_core.scans import open_subject
+
+    tmp = out_dir.with_name(out_dir.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    ck = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)
+    keep = {k: v for k, v in ck.items() if k in ("format", "nets", "subjects", "point_index",
+                                                  "features", "step", "config")}
+    torch.save(keep, tmp / "checkpoint.pt")
+    shutil.copy2(run_dir / "config.toml", tmp / "config.toml")
+    shutil.copytree(run_dir / "templates", tmp / "templates")
+    # the held-out motion's simulated frames, as ground truth for the demo's metrics
+    subject = open_subject(subject_dir)
+    names = set(_split_names(subject_dir, "extrapolation"))
+    frames = [subject.load_frame(p) for p in subject.frame_paths("test") if p.stem in names]
+    if not frames:
+        raise FiteError("no extrapolation frames to keep as ground truth", path=subject_dir)
+    rng = np.random.default_rng(recipe.seed)
+    m = min(recipe.holdout_points, frames[0].scan_pc.shape[0])
+    idx = np.sort(rng.choice(frames[0].scan_pc.shape[0], m, replace=False))
+    save_npz_atomic(
+        tmp / HOLDOUT_FILE, motion=np.array(recipe.holdout),
+        poses=np.stack([f.pose for f in frames]).astype(np.float32),
+        transl=np.stack([f.transl for f in frames]).astype(np.float32),
+        points=np.stack([f.scan_pc[idx] for f in frames]).astype(np.float16),
+        normals=np.stack([f.scan_n[idx] for f in frames]).astype(np.float16),
+    )
+    save_config(recipe, tmp / RECIPE_FILE)
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    tmp.rename(out_dir)
+
+
+def _split_names(subject_dir: Path, kind: str) -> list[str]:
+    from fite_core.fileio import read_toml
+
+    splits = read_toml(subject_dir / "splits.toml")
+    if kind not in splits:
+        raise FiteError("missing split list", path=subject_dir / "splits.toml", field=kind)
+    return [str(n) for n in splits[kind]]
+
+
+def retrain(work: Path, out_dir: Path, recipe: DemoRecipe | None = None) -> dict[str, float]:
+    """Rebuild the default avatar under ``work`` and export it to ``out_dir``.
+
+    Every step is a ``fite`` command, so each can also be run (and resumed) by hand; a step
+    whose output already exists is skipped. Returns seconds per step.
+    """
+    recipe = recipe or DemoRecipe()
+    work.mkdir(parents=True, exist_ok=True)
+    subject = work / recipe.outfit
+    field = work / "field.npz"
+    t_run, template = work / "template_run", work / "template.npz"
+    a_run = work / "avatar_run"
+    steps: list[tuple[str, Path, list[str]]] = [
+        ("synth", subject / "splits.toml",
+         ["synth", "--outfit", recipe.outfit, "--motions", ",".join(recipe.motions),
+          "--holdout-motions", recipe.holdout, "--frames", str(recipe.frames),
+          "--points", str(recipe.points), "--seed", str(recipe.seed), "--out", str(subject)]),
+        ("skinning", field, ["skinning", "build", "--body", "open", "--out", str(field)]),
+        ("template_train", t_run / "done",
+         ["template", "train", "--subject", str(subject), "--profile", recipe.template_profile,
+          "--field", str(field), "--out", str(t_run)]),
+        ("template_extract", template,
+         ["template", "extract", str(t_run), "--out", str(template),
+          "--points", str(recipe.template_points)]),
+        ("avatar_train", a_run / "done",
+         ["avatar", "train", "--subjects", str(subject), "--template", str(template),
+          "--profile", recipe.avatar_profile, "--out", str(a_run)]),
+    ]
+    timings: dict[str, float] = {}
+    for name, output, argv in steps:
+        if output.exists():
+            print(f"= {name}: {output} exists, skipped", flush=True)
+            continue
+        t0 = time.perf_counter()
+        _fite(argv)
+        if name.endswith("_train"):
+            output.write_text("done\n")
+        timings[name] = time.perf_counter() - t0
+    export_avatar(a_run, subject, out_dir, recipe)
+    timings["total"] = sum(timings.values())
+    return timings
+
+
+# ------------------------------------------------------------------ the demo
+
+
+@dataclasses.dataclass
+class Holdout:
+    """The held-out motion and its simulated ground truth: ``poses [T,72]``, ``transl
+    [T,3]``, ``points``/``normals [T,M,3]``."""
+
+    motion: str
+    poses: np.ndarray
+    transl: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+
+    @classmethod
+    def load(cls, path: Path) -> Holdout:
+        data = load_npz(path)
+        poses = require_array(data, "poses", path, (None, 72))
+        t = poses.shape[0]
+        return cls(
+            str(data.get("motion", "holdout")), poses.astype(np.float32),
+            require_array(data, "transl", path, (t, 3)).astype(np.float32),
+            require_array(data, "points", path, (t, None, 3)).astype(np.float32),
+            require_array(data, "normals", path, (t, None, 3)).astype(np.float32))
+
+
+def score(avatar: Any, holdout: Holdout) -> dict[str, Any]:
+    """Point d_cham (x1e5) and S_cos of the avatar and of the LBS-posed template alone,
+    averaged over the held-out frames."""
+    from fite_core.metrics import point_metrics
+
+    pts, nrm = avatar.pose(holdout.poses, holdout.transl)
+    lbs_pts, lbs_nrm = avatar.pose_template(holdout.poses, holdout.transl)
+    rows = {"fite": [], "lbs_template": []}
+    for i in range(len(holdout.poses)):
+        gt_p, gt_n = holdout.points[i], holdout.normals[i]
+        rows["fite"].append(point_metrics(pts[i], nrm[i], gt_p, gt_n))
+        rows["lbs_template"].append(point_metrics(lbs_pts[i], lbs_nrm[i], gt_p, gt_n))
+    out: dict[str, Any] = {"motion": holdout.motion, "frames": len(holdout.poses),
+                           "gt_points": int(holdout.points.shape[1])}
+    for key, ms in rows.items():
+        out[key] = {"d_cham_x1e5": float(np.mean([m["d_cham"] for m in ms]) * 1e5),
+                    "s_cos": float(np.mean([m["s_cos"] for m in ms]))}
+    return out
+
+
+def _stitch(pngs: list[Path], out: Path) -> None:
+    """Put rendered frames side by side into one PNG."""
+    import matplotlib.image as mpimg
+
+    imgs = [mpimg.imread(str(p)) for p in pngs]
+    h = min(i.shape[0] for i in imgs)
+    strip = np.concatenate([i[:h, :, :3] for i in imgs], axis=1)
+    tmp = out.with_name(out.stem + ".tmp.png")
+    mpimg.imsave(str(tmp), np.clip(strip, 0, 1))
+    tmp.replace(out)
+
+
+def run_demo(avatar_dir: Path, out_dir: Path, strip_frames: int = 4, samples: int = 8,
+             height: int = 360, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Pose the avatar with its held-out motion in headless Blender and write the outputs."""
+    import bpy
+
+    import fite_blender
+    from fite_blender import batch, operators
+    from fite_blender.avatar_object import avatar_objects
+    from fite_blender.bake import BakeJob, BakeSettings
+    from fite_core.avatar import Avatar
+    from fite_core.body import load_body
+    from fite_core.cli.common import progress
+    from fite_core.motion import PoseSequence, save_amass_npz
+
+    t_start = time.perf_counter()
+    avatar_dir, out_dir = Path(avatar_dir), Path(out_dir).resolve()
+    holdout_path = avatar_dir / HOLDOUT_FILE
+    if not holdout_path.exists():
+        raise FiteError("the avatar folder has no held-out ground truth; run "
+                        "`fite demo --retrain`", path=holdout_path)
+    holdout = Holdout.load(holdout_path)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    body = load_body("open")
+    motion_path = out_dir / f"{holdout.motion}.npz"
+    seq = PoseSequence(holdout.poses, holdout.transl, 30.0, "y", f"holdout:{holdout.motion}",
+                       None, None)
+    save_amass_npz(motion_path, seq, root_joint=body.joints[0])
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    fite_blender.register()
+    try:
+        context = bpy.context
+        scene = context.scene
+        arm = operators.import_motion(context, motion_path, "open", ground=False)
+        obj = operators.load_avatar_onto(context, avatar_dir, arm, "POINTS", 0)
+        log(f"avatar: {len(obj.data.vertices)} points, frames {scene.frame_start}.."
+            f"{scene.frame_end}")
+        job = BakeJob(context, obj, BakeSettings(scene.frame_start, scene.frame_end,
+                                                 str(out_dir), name="fite_demo", ply=True))
+        for _ in progress(range(job.total), "bake"):
+            job.step()
+        baked = job.finish()
+        baked_obj = bpy.data.objects[baked.baked_object]
+        # the live avatar needs fite_core; the saved file keeps only the baked copy
+        for o in avatar_objects(scene):
+            bpy.data.objects.remove(o, do_unlink=True)
+        batch.setup_render(scene, height, samples)
+        n = scene.frame_end - scene.frame_start + 1
+        picks = sorted({scene.frame_start + round(i * (n - 1) / max(1, strip_frames - 1))
+                        for i in range(strip_frames)})
+        render_dir = out_dir / "render"
+        pngs = []
+        for f in progress(picks, "render"):
+            pngs.extend(Path(p) for p in batch.render_frames(scene, render_dir, (f, f)))
+        _stitch(pngs, out_dir / "preview.png")
+        blend = out_dir / "fite_demo.blend"
+        bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+        for mod in baked_obj.modifiers:  # a relative cache path keeps demo_out movable
+            if mod.type == "MESH_CACHE":
+                mod.filepath = bpy.path.relpath(mod.filepath)
+        bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    finally:
+        fite_blender.unregister()
+    metrics = score(Avatar.load(avatar_dir), holdout)
+    metrics_path = out_dir / "metrics.json"
+    metrics_path.write_text(json.dumps(metrics, indent=2) + "\n")
+    return {"blend": str(blend), "pc2": baked.pc2, "ply_dir": baked.ply_dir,
+            "preview": str(out_dir / "preview.png"), "metrics": str(metrics_path),
+            "frames": baked.frames, "points": baked.points,
+            "seconds": time.perf_counter() - t_start, **{"scores": metrics}}

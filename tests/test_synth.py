@@ -1,0 +1,41 @@
+"""The cloth-simulated benchmark: a tiny simulation in the bpy module (stand-in body)."""
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.bpy
+
+
+def test_tiny_simulation_writes_valid_frames(tmp_path):
+    from fite_blender.synth import SynthConfig, generate_subject
+    from fite_blender.synth_cli import subject_stats
+    from fite_core.fileio import load_npz, read_toml
+    from fite_core.garments import stand_in_body
+    from fite_core.scans import open_subject
+
+    body = stand_in_body(0.035)
+    cfg = SynthConfig(outfit="skirt", motions=("walk", "squat"), frames=3, points=500,
+                      resolution=0.07, settle_frames=2, blend_frames=2, quality=3,
+                      interp_every=3)
+    timing = generate_subject(tmp_path / "subj", cfg, body=body)
+    assert timing["frames"] == 6 and timing["sim_s_per_frame"] > 0
+    subj = open_subject(tmp_path / "subj")
+    train, test = subj.frame_paths("train"), subj.frame_paths("test")
+    # squat is held out (extrapolation); frame 1 of walk is the interpolation frame
+    assert [p.stem for p in test] == ["squat_0000", "squat_0001", "squat_0002", "walk_0001"]
+    assert [p.stem for p in train] == ["walk_0000", "walk_0002"]
+    splits = read_toml(tmp_path / "subj" / "splits.toml")
+    assert splits["interpolation"] == ["walk_0001"] and splits["extrapolation"][0] == "squat_0000"
+    g = load_npz(tmp_path / "subj" / "garment.npz")
+    nb = int(g["body_vertex_count"])
+    for p in train + test:
+        fr = subj.load_frame(p)
+        assert fr.scan_pc.shape == (500, 3)
+        # the garment part of the scan is the simulated garment of that frame
+        k = [str(n) for n in g["frame_names"]].index(p.stem)
+        assert np.allclose(fr.scan_v[nb:], g["garment_vertices"][k])
+    assert subj.info.outfit == "skirt"
+    st = subject_stats(tmp_path / "subj")
+    assert st["frames"] == 6 and st["max_garment_body_distance"] < 0.3
+    assert st["garment_samples"] > 0 and st["inside_fraction"] < 0.02
+    assert set(st["hem_motion"]) == {"walk", "squat"}
