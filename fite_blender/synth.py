@@ -53,12 +53,16 @@ class SynthConfig:
         interp_every: every n-th frame of a training motion is an interpolation test frame.
         settle_frames: frames held in the canonical pose before a motion.
         blend_frames: frames easing from the canonical pose into the motion.
+        lead_frames: frames of a built-in motion simulated but not exported, so the exported
+            frames start after the motion's ease-in (its acceleration) is over.
         quality: cloth solver steps per frame.
         collision_quality: collision steps per solver step.
         collision_distance: cloth-body collision distance, metres.
         mass: cloth vertex mass, kg.
         stiffness: tension/compression stiffness.
         bending: bending stiffness.
+        air_damping: air viscosity (Blender's default is 1).
+        pin_stiffness: stiffness of the springs pulling pinned vertices to the skinned ones.
     """
 
     outfit: str = "dress"
@@ -73,12 +77,32 @@ class SynthConfig:
     interp_every: int = 10
     settle_frames: int = 12
     blend_frames: int = 15
+    lead_frames: int = 45
     quality: int = 5
     collision_quality: int = 2
     collision_distance: float = 0.006
-    mass: float = 0.25
-    stiffness: float = 15.0
-    bending: float = 0.5
+    mass: float = 0.1
+    stiffness: float = 40.0
+    bending: float = 4.0
+    air_damping: float = 0.3
+    pin_stiffness: float = 1.0
+
+
+def outfit_defaults(outfit: str) -> dict:
+    """Simulation settings that differ from :class:`SynthConfig`'s defaults for ``outfit``.
+
+    The close-fitting suit is light and held near the skinned body by stiff pin springs
+    (CAPE-like: it follows the body, with small pose-dependent deviations).
+    """
+    if outfit == "tight":
+        return {"mass": 0.05, "pin_stiffness": 5.0}
+    return {}
+
+
+def synth_config(outfit: str = "dress", **overrides: object) -> SynthConfig:
+    """A :class:`SynthConfig` for ``outfit`` with its :func:`outfit_defaults`, then
+    ``overrides`` (field names of :class:`SynthConfig`)."""
+    return SynthConfig(**{"outfit": outfit, **outfit_defaults(outfit), **overrides})
 
 
 # ------------------------------------------------------------------ coordinates
@@ -230,9 +254,9 @@ def _add_cloth(obj: bpy.types.Object, cfg: SynthConfig, frame_end: int) -> bpy.t
     s.compression_stiffness = float(cfg.stiffness)
     s.shear_stiffness = float(cfg.stiffness) / 3
     s.bending_stiffness = float(cfg.bending)
-    s.air_damping = 0.3
+    s.air_damping = float(cfg.air_damping)
     s.vertex_group_mass = "pin"
-    s.pin_stiffness = 1.0
+    s.pin_stiffness = float(cfg.pin_stiffness)
     c = cloth.collision_settings
     c.use_collision = True
     c.use_self_collision = False
@@ -271,12 +295,19 @@ def _evaluated_vertices(obj: bpy.types.Object) -> np.ndarray:
 # ------------------------------------------------------------------ motions and splits
 
 
-def resolve_motions(cfg: SynthConfig, body: BodyModel) -> list[tuple[str, PoseSequence]]:
-    """``[(name, Y-up sequence of cfg.frames frames at cfg.fps)]`` for the config's motions."""
-    out: list[tuple[str, PoseSequence]] = []
+def resolve_motions(cfg: SynthConfig, body: BodyModel) -> list[tuple[str, PoseSequence, int]]:
+    """``[(name, Y-up sequence at cfg.fps, lead)]`` for the config's motions: the sequence's
+    first ``lead`` frames are simulated, not exported; ``cfg.frames`` frames follow them.
+
+    Built-in motions ease in from the canonical pose over up to a second; their lead is
+    ``cfg.lead_frames``, so the exported frames show the motion at its own speed. A motion
+    file starts where it starts (lead 0) and is cut to ``cfg.frames``.
+    """
+    out: list[tuple[str, PoseSequence, int]] = []
+    lead = max(0, int(cfg.lead_frames))
     for k, name in enumerate(cfg.motions):
-        out.append((str(name), procedural_motion(str(name), cfg.frames, cfg.fps,
-                                                 cfg.seed + k)))
+        out.append((str(name), procedural_motion(str(name), cfg.frames + lead, cfg.fps,
+                                                 cfg.seed + k), lead))
     if cfg.motion_file:
         seq = load_motion(cfg.motion_file)
         if seq.up_axis != "y":
@@ -287,13 +318,13 @@ def resolve_motions(cfg: SynthConfig, body: BodyModel) -> list[tuple[str, PoseSe
         base = Path(cfg.motion_file).stem or "motion"
         name = base
         i = 1
-        while name in {n for n, _ in out}:
+        while name in {n for n, _, _ in out}:
             name = f"{base}{i}"
             i += 1
-        out.append((name, seq))
+        out.append((name, seq, 0))
     if not out:
         raise FiteError("no motions given", field="motions", expected="at least one motion")
-    names = [n for n, _ in out]
+    names = [n for n, _, _ in out]
     if len(set(names)) != len(names):
         raise FiteError("a motion is given twice", field="motions", expected="distinct names",
                         found=str(names))
@@ -327,7 +358,7 @@ def generate_subject(out: str | Path, cfg: SynthConfig, progress: Callable | Non
     else:
         body_spec = "body.npz"
     motions = resolve_motions(cfg, body)
-    names = [n for n, _ in motions]
+    names = [n for n, _, _ in motions]
     holdout = set(cfg.holdout_motions) if cfg.holdout_motions else {names[-1]}
     unknown = sorted(holdout - set(names))
     if unknown:
@@ -363,8 +394,7 @@ def generate_subject(out: str | Path, cfg: SynthConfig, progress: Callable | Non
     save_config(cfg, out / CONFIG_FILE)
 
     canon = canonical_pose().numpy()
-    pre = cfg.settle_frames + cfg.blend_frames
-    total = sum(s.num_frames for _, s in motions)
+    total = sum(s.num_frames - lead for _, s, lead in motions)
     frame_names: list[str] = []
     frame_motion: list[str] = []
     frame_split: list[str] = []
@@ -376,7 +406,10 @@ def generate_subject(out: str | Path, cfg: SynthConfig, progress: Callable | Non
     bar_it = iter(bar) if bar is not None else None
     body_faces = body.faces
     nb = body.num_vertices
-    for m_idx, (mname, seq) in enumerate(motions):
+    n_warm = 0
+    for m_idx, (mname, seq, lead) in enumerate(motions):
+        pre = cfg.settle_frames + cfg.blend_frames + lead
+        n_warm += pre
         seq_w = warmup(seq, cfg.blend_frames, start_transl=seq.transl[0])
         settle_p = np.broadcast_to(canon, (cfg.settle_frames, 72))
         settle_t = np.broadcast_to(seq.transl[0], (cfg.settle_frames, 3))
@@ -390,6 +423,7 @@ def generate_subject(out: str | Path, cfg: SynthConfig, progress: Callable | Non
         for f in range(1, pre + 1):
             scene.frame_set(f)
         t_warm += time.perf_counter() - tw
+        seq = seq.slice(lead)
         posed = pose_body(body, torch.as_tensor(seq.poses), torch.as_tensor(seq.transl))
         body_v = posed.vertices.numpy()
         for i in range(seq.num_frames):
@@ -431,10 +465,10 @@ def generate_subject(out: str | Path, cfg: SynthConfig, progress: Callable | Non
         "outfit": cfg.outfit, "frames": n_frames, "garment_vertices": garment.num_vertices,
         "body_vertices": nb, "garment_build_s": round(t_garment, 3),
         "warmup_s": round(t_warm, 3),
-        "warmup_frames": pre * len(motions),
+        "warmup_frames": n_warm,
         "sim_s_per_frame": round(t_sim / max(n_frames, 1), 4),
         "export_s_per_frame": round(t_export / max(n_frames, 1), 4),
-        "warmup_s_per_frame": round(t_warm / max(pre * len(motions), 1), 4),
+        "warmup_s_per_frame": round(t_warm / max(n_warm, 1), 4),
         "total_s": round(time.perf_counter() - t0, 2),
     }
     write_text_atomic(out / TIMING_FILE, to_toml(timing))

@@ -24,6 +24,7 @@ TIMING_FILE = "synth_timing.toml"
 MAX_DISTANCE_M = 0.3
 MAX_INSIDE_FRACTION = 0.02
 MIN_HEM_MOTION_M = 0.02
+SWINGING_OUTFITS = ("dress",)  # outfits whose hem must swing (hem_walk_ok)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -40,6 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--points", type=int, default=20000, help="scan_pc samples per frame")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resolution", type=float, default=0.025, help="garment edge length, metres")
+    p.add_argument("--lead-frames", type=int, default=45,
+                   help="frames of a built-in motion's ease-in simulated but not exported")
     p.add_argument("--quality", type=int, default=5, help="cloth solver steps per frame")
     p.add_argument("--interp-every", type=int, default=10,
                    help="every n-th frame of a training motion is an interpolation test frame")
@@ -71,22 +74,24 @@ def _names(text: str) -> tuple[str, ...]:
 def _generate(args: argparse.Namespace) -> int:
     if not args.out:
         raise FiteError("no output folder", field="--out", expected="a subject folder")
-    from fite_blender.synth import SynthConfig, generate_subject
+    from fite_blender.synth import generate_subject, synth_config
     from fite_core.cli.common import print_json, progress
 
-    kw = dict(outfit=args.outfit, motions=_names(args.motions), motion_file=args.motion_file,
+    kw = dict(motions=_names(args.motions), motion_file=args.motion_file,
               frames=args.frames, fps=args.fps, points=args.points, seed=args.seed,
               resolution=args.resolution, holdout_motions=_names(args.holdout_motions),
-              interp_every=args.interp_every, quality=args.quality)
+              interp_every=args.interp_every, quality=args.quality,
+              lead_frames=args.lead_frames)
     if args.tiny:
         kw.update(motions=_names(args.motions)[:2] if args.motions != "walk,run,squat,twist"
                   else ("walk", "squat"), frames=min(args.frames, 6),
                   points=min(args.points, 2000), resolution=max(args.resolution, 0.06),
-                  settle_frames=4, blend_frames=4, quality=min(args.quality, 4))
+                  settle_frames=4, blend_frames=4, lead_frames=min(args.lead_frames, 4),
+                  quality=min(args.quality, 4))
     if kw["frames"] < 1 or kw["points"] < 1:
         raise FiteError("frames and points must be positive", field="--frames/--points",
                         expected=">= 1", found=f"{kw['frames']}/{kw['points']}")
-    cfg = SynthConfig(**kw)
+    cfg = synth_config(args.outfit, **kw)
 
     def bar(it, desc, total):
         return progress(it, desc, total=total, quiet=args.quiet)
@@ -123,7 +128,9 @@ def subject_stats(root: str | Path) -> dict:
       same for garment vertices.
     - ``hem_motion``: per motion, mean distance (m) between the simulated hem and the same hem
       merely skinned from the rest garment (the pose-dependent motion; the dress must exceed
-      0.02 while walking); ``garment_motion`` the same over all garment vertices.
+      0.02 while walking: ``hem_walk_ok``); ``garment_motion`` the same over all garment
+      vertices.
+    - ``max_distance_by_motion``: the largest distance per motion.
     """
     import igl
     import torch
@@ -154,13 +161,16 @@ def subject_stats(root: str | Path) -> dict:
     inside_s = total_s = 0
     inside_v = total_v = 0
     per_motion: dict[str, list[tuple[float, float]]] = {}
+    max_by_motion: dict[str, float] = {}
     for k, name in enumerate(names):
         fr = subj.load_frame(paths[name])
         bv = fr.scan_v[:nb].astype(np.float64)
         bf = fr.scan_f[:fb].astype(np.int64)
         gv = g["garment_vertices"][k].astype(np.float64)
         sq, _, _ = igl.point_mesh_squared_distance(gv, bv, bf)
-        max_d = max(max_d, float(np.sqrt(sq.max())))
+        d_max = float(np.sqrt(sq.max()))
+        max_d = max(max_d, d_max)
+        max_by_motion[motions[k]] = max(max_by_motion.get(motions[k], 0.0), d_max)
         wv = winding_numbers(bv, bf, gv)
         inside_v += int((wv > 0.5).sum())
         total_v += len(gv)
@@ -183,6 +193,7 @@ def subject_stats(root: str | Path) -> dict:
         "subject": str(root), "outfit": subj.info.outfit, "frames": len(names),
         "garment_vertices": int(len(g["garment_rest"])),
         "max_garment_body_distance": round(max_d, 4),
+        "max_distance_by_motion": {m: round(v, 4) for m, v in max_by_motion.items()},
         "inside_fraction": round(inside_frac, 5),
         "garment_samples": total_s,
         "inside_vertex_fraction": round(inside_v / max(total_v, 1), 5),
@@ -190,7 +201,7 @@ def subject_stats(root: str | Path) -> dict:
     }
     checks = {"max_distance_ok": max_d < MAX_DISTANCE_M,
               "inside_ok": inside_frac < MAX_INSIDE_FRACTION}
-    if "walk" in hem_motion:
+    if "walk" in hem_motion and subj.info.outfit in SWINGING_OUTFITS:
         checks["hem_walk_ok"] = hem_motion["walk"] > MIN_HEM_MOTION_M
     out.update(checks)
     timing_path = root / TIMING_FILE

@@ -18,7 +18,6 @@ trained on, copied, so a run is self-contained).
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from pathlib import Path
 from typing import Any
@@ -78,11 +77,11 @@ class AvatarConfig:
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
     # the best one-subject avatar in about 30 minutes on 2 CPU cores
-    # (posmaps 64x64 with 6 downsamplings, 4000 points, larger learning rates for the short
-    # schedule)
-    "cpu": {"profile": "cpu", "resolution": 64, "unet_depth": 6, "num_points": 4000,
-            "scan_points": 6000, "epochs": 0, "steps": 1000, "lr_net": 1e-3, "lr_feat": 1e-3,
-            "checkpoint_every": 20, "log_every": 5},
+    # (posmaps 64x64 with 6 downsamplings, 2000 points, larger learning rates and an earlier
+    # normal-loss switch for the short schedule; about 20 minutes on the loaded 2-core machine)
+    "cpu": {"profile": "cpu", "resolution": 64, "unet_depth": 6, "num_points": 2000,
+            "scan_points": 3000, "epochs": 0, "steps": 300, "lr_net": 1e-3, "lr_feat": 1e-3,
+            "normal_start": 0.3, "checkpoint_every": 20, "log_every": 5},
     # seconds, for tests and smoke runs
     "tiny": {"profile": "tiny", "resolution": 32, "unet_depth": 5, "unet_width": 4,
              "decoder_width": 32, "num_points": 300, "scan_points": 400, "batch_size": 2,
@@ -142,7 +141,7 @@ class SubjectState:
         self.template = template
         self.device = device
         self.point_index = np.asarray(point_index, dtype=np.int64)
-        self.renderer = PosmapRenderer(template, posmap_config)
+        self.renderer = PosmapRenderer(template, posmap_config).to(device)
         pts = np.asarray(template.points, dtype=np.float32)[self.point_index]
         self.points_np = pts
         self.points = torch.as_tensor(pts, device=device)
@@ -163,7 +162,7 @@ class SubjectState:
 
     def posmaps(self, poses: torch.Tensor) -> torch.Tensor:
         """``[B, 4, 3, H, W]`` for ``poses [B, 72]`` (root rotation removed inside)."""
-        return self.renderer.posmaps(poses.to("cpu")).to(self.device)
+        return self.renderer.posmaps(poses.to(self.device))
 
     def transforms(self, poses: torch.Tensor) -> torch.Tensor:
         """Canonical-to-pose joint transforms ``[B, 24, 4, 4]`` (full pose, no transl)."""
@@ -329,7 +328,7 @@ class Avatar:
     def posmaps(self, pose: Any) -> np.ndarray:
         """The four posmaps ``[4, 3, H, W]`` of one pose ``[72]``."""
         p, _ = check_motion(np.asarray(pose, dtype=np.float32).reshape(-1), None)
-        return self.state.renderer.posmaps(p)[0].numpy()
+        return self.state.posmaps(p)[0].cpu().numpy()
 
     def _run(self, poses: Any, transl: Any, frame_batch: int, **kw: Any
              ) -> tuple[np.ndarray, np.ndarray]:
@@ -592,7 +591,3 @@ def bench_avatar(profiles: tuple[str, ...] = ("cpu", "paper"), point_counts: tup
             })
     return results
 
-
-def chamfer_ratio(a: float, b: float) -> float:
-    """``1 - a / b`` (how much lower ``a`` is than ``b``), NaN when b is 0."""
-    return float(1.0 - a / b) if b > 0 else math.nan

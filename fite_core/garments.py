@@ -2,14 +2,15 @@
 
 Four outfits for the synthetic benchmark (``fite_blender.synth`` simulates them):
 
-- ``dress``: a strapless dress with a fitted bodice (from just under the arms to the waist)
-  and a flared skirt to below the knee. A ring grid (quads), pinned at the top band and the
-  waist.
+- ``dress``: a strapless fit-and-flare dress: a fitted bodice from just under the arms over
+  the hips, and a flared skirt to just below the knee. A ring grid (quads), pinned down to
+  the widest level of the hips.
 - ``skirt``: a short flared skirt from the waist to mid-thigh, pinned at the waistband.
 - ``shirt``: a loose short-sleeved shirt (4 cm off the body) over shorts (2 cm off), pinned
   at the shoulders and the shorts' waistband.
 - ``tight``: a close-fitting suit (1 cm off the body) from the neck to wrists and ankles,
-  every vertex weakly pinned (it follows the body, CAPE-like), firmly at waist and shoulders.
+  every vertex pinned to the skinned body (weight 0.6: it follows the body, CAPE-like),
+  firmly (1.0) at the waist and shoulders.
 
 Dress and skirt are star-shaped rings: at each height the convex hull of the body's
 cross-section (arms left out) plus ease, falling monotonically below the hips and flared.
@@ -46,13 +47,15 @@ class GarmentConfig:
         resolution: target edge length in metres (ring spacing / marching-cubes cell).
         ease: extra room of fitted parts over the body, metres (dress bodice, waistbands).
         flare: radius gained per metre below the hips (dress and skirt).
+        hem_below_knee: how far the dress's hem lies below the knee joints, metres.
         smooth_weights: Laplacian smoothing iterations of the skinning weights.
     """
 
     outfit: str = "dress"
     resolution: float = 0.025
     ease: float = 0.015
-    flare: float = 0.08
+    flare: float = 0.05
+    hem_below_knee: float = 0.03
     smooth_weights: int = 8
 
 
@@ -187,7 +190,7 @@ def _ring_garment(body: BodyModel, cfg: GarmentConfig) -> tuple[np.ndarray, np.n
 
     if cfg.outfit == "dress":
         y_top = armpit - 0.03
-        y_bottom = y_knee - 0.07
+        y_bottom = y_knee - float(cfg.hem_below_knee)
     else:  # skirt
         y_top = y_waist
         y_bottom = y_hipj - 0.42 * (y_hipj - y_knee)
@@ -233,9 +236,10 @@ def _ring_garment(body: BodyModel, cfg: GarmentConfig) -> tuple[np.ndarray, np.n
     y = v[:, 1]
     band = 1.0 - np.clip((y_waist - 0.01 - y) / 0.06, 0.0, 1.0)
     if cfg.outfit == "dress":
-        pin = np.maximum(pin, np.where(y >= y_waist - 0.07, band, 0.0).astype(np.float32))
-        # the bodice above the waist is fitted: it follows the body
-        pin = np.maximum(pin, (y >= y_waist).astype(np.float32))
+        # fit and flare: the bodice and the hips are fitted (they follow the body); the skirt
+        # swings freely below the widest level of the hips, the pinning fading over 6 cm
+        hips = np.clip(1.0 - (y_wide - y) / 0.06, 0.0, 1.0)
+        pin = np.maximum(pin, np.where(y >= y_wide - 0.06, hips, 0.0).astype(np.float32))
     else:
         pin = np.maximum(pin, np.where(y >= y_waist - 0.05, band, 0.0).astype(np.float32))
     hem = row_of == n_rows - 1
@@ -442,7 +446,7 @@ def _offset_garment(body: BodyModel, cfg: GarmentConfig) -> tuple[np.ndarray, np
         firm = ((np.abs(v[:, 1] - y_w) < 0.04)
                 | ((v[:, 1] >= y_sh - 0.03)
                    & (np.abs(v[:, 0] - j[0, 0]) < np.abs(j[_J["L_shoulder"], 0] - j[0, 0]))))
-        pin = np.where(firm, 1.0, 0.3).astype(np.float32)
+        pin = np.where(firm, 1.0, 0.6).astype(np.float32)
         pieces.append((v, fc, pin))
     else:
         raise FiteError("unknown outfit", field="outfit", expected=f"one of {OUTFITS}",

@@ -177,9 +177,21 @@ class PosmapRenderer:
         self._pix_w = torch.as_tensor(w.astype(np.float32))  # [P,24]
         self._joints = torch.as_tensor(np.asarray(template.body_joints, dtype=np.float32))
         self._canon = torch.as_tensor(np.asarray(template.canonical_pose, dtype=np.float32))
-        self._pix_ph = torch.cat([self._pix_p, torch.ones(len(self._pix_p), 1)], 1)  # [P,4]
+        ph = torch.cat([self._pix_p, torch.ones(len(self._pix_p), 1)], 1)  # [P,4]
+        q = (self._pix_w[:, :, None] * ph[:, None, :]).reshape(-1, 96)  # [P, 24*4]
+        self._pix_qt = q.t().contiguous()  # [96, P]
+        hw = res * res
+        view, local = self._pix // hw, self._pix % hw
+        # flat position of (pixel, channel) in [4, 3, H, W], channel-major per batch row
+        self._pix_pos = torch.cat([view * 3 * hw + c * hw + local for c in range(3)])  # [3P]
         t_can, _ = joint_transforms(self._canon[None], self._joints, template.parents)
         self._canon_inv = torch.linalg.inv(t_can[0])  # [24,4,4]
+
+    def to(self, device: str | torch.device) -> PosmapRenderer:
+        """Move the per-pixel tables to ``device`` (posmaps are then made there); returns self."""
+        for name in ("_pix_qt", "_pix_pos", "_joints", "_canon_inv"):
+            setattr(self, name, getattr(self, name).to(device))
+        return self
 
     @property
     def resolution(self) -> int:
@@ -214,11 +226,12 @@ class PosmapRenderer:
         b, res = poses.shape[0], self.resolution
         t_pose, _ = joint_transforms(poses, self._joints.to(dev), self.template.parents)
         t = t_pose @ self._canon_inv.to(dev)  # [B,24,4,4] canonical -> pose
-        a = (self._pix_w.to(dev) @ t[:, :, :3, :].reshape(b, 24, 12)).view(b, -1, 3, 4)
-        vals = (a * self._pix_ph.to(dev)[None, :, None, :]).sum(-1)  # [B,P,3]
-        out = torch.zeros(b, 4 * res * res, 3, dtype=vals.dtype, device=dev)
-        out[:, self._pix.to(dev)] = vals
-        return out.reshape(b, 4, res, res, 3).permute(0, 1, 4, 2, 3).contiguous()
+        # posed[p, i] = sum_{j,m} T[j,i,m] w[p,j] ph[p,m]: one GEMM [3B, 96] x [96, P]
+        tm = t[:, :, :3, :].permute(0, 2, 1, 3).reshape(3 * b, 96)
+        vals = (tm @ self._pix_qt.to(dev)).reshape(b, -1)  # [B, 3P], channel-major
+        out = torch.zeros(b, 4 * 3 * res * res, dtype=vals.dtype, device=dev)
+        out.index_copy_(1, self._pix_pos.to(dev), vals)
+        return out.view(b, 4, 3, res, res)
 
     def canonical_pixel_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per covered pixel: ``(flat index into [4*H*W] [P], canonical point [P,3],

@@ -74,6 +74,7 @@ class DiffusedFieldConfig:
         smoother_degree: Chebyshev smoothing sweeps per V-cycle side.
         channel_chunk: channels solved together; 0 = choose from the resolution (memory).
         storage: ``"float32"`` or ``"float16"`` grid in the saved file.
+        device: where the solve runs: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"``.
     """
 
     resolution: int = DEFAULT_RESOLUTION
@@ -88,6 +89,7 @@ class DiffusedFieldConfig:
     smoother_degree: int = 3
     channel_chunk: int = 0
     storage: str = "float32"
+    device: str = "auto"
 
     def validate(self) -> None:
         checks = [
@@ -414,6 +416,9 @@ def build_diffused_field(
     grads = surface_gradients(canon, body.faces, body.weights, config.gradient_mode)
     grid = GridSpec.around(canon, config.resolution, config.box_scale)
     chunk = config.chunk()
+    device = config.device
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
     total = total_iterations(config.max_iter, NUM_JOINTS, chunk)
     ticks: Iterator[int] | None = None
     if progress:
@@ -429,7 +434,7 @@ def build_diffused_field(
     values, stats = solve_field(
         grid, canon, body.weights, grads, config.lambda_p, config.lambda_g, config.lambda_reg,
         max_iter=config.max_iter, tol=config.tol, coarsest=config.coarsest,
-        smoother_degree=config.smoother_degree, channel_chunk=chunk,
+        smoother_degree=config.smoother_degree, channel_chunk=chunk, device=device,
         on_iter=on_iter if ticks is not None else None)
     if ticks is not None:
         for _ in ticks:  # finish (and close) the bar
@@ -442,9 +447,11 @@ def build_diffused_field(
         "solve_seconds": round(time.perf_counter() - t0, 3),
         "levels": stats.levels,
         "iterations": stats.iterations,
+        "coarse_iterations": stats.coarse_iterations,
         "residual": [float(f"{r:.3g}") for r in stats.residual],
         "setup_seconds": round(stats.setup_s, 3),
         "threads": torch.get_num_threads(),
+        "device": str(device),
     }
     return SkinningField(v, grid, body.fingerprint(), meta=meta)
 
@@ -486,7 +493,7 @@ def probe_lines(body: BodyModel, spacing: float = 1e-3) -> list[np.ndarray]:
     lines = []
     for a, b in segs:
         length = float(np.linalg.norm(b - a))
-        m = max(2, int(length / spacing) + 1)
+        m = max(2, math.ceil(length / spacing) + 1)  # steps at most `spacing`
         t = np.linspace(0.0, 1.0, m)[:, None]
         lines.append((a + t * (b - a)).astype(np.float32))
     return lines

@@ -249,16 +249,17 @@ class GridOperator:
     """
 
     def __init__(self, grid: GridSpec, points: np.ndarray, lambda_p: float, lambda_g: float,
-                 lambda_reg: float) -> None:
+                 lambda_reg: float, device: str | torch.device = "cpu") -> None:
         self.grid = grid
+        self.device = torch.device(device)
         self.r = grid.resolution
         self.reg_scale = float(lambda_reg) / grid.spacing
         idx, wt, dwt = trilinear_stencil(grid, points)
-        self.idx = torch.from_numpy(idx)  # [V, 8]
+        self.idx = torch.from_numpy(idx).to(self.device)  # [V, 8]
         # rows of the vertex terms: sqrt(lambda_p) P, sqrt(lambda_g) G_x, G_y, G_z -> [4, V, 8]
         coef = np.concatenate([math.sqrt(lambda_p) * wt[None],
                                math.sqrt(lambda_g) * np.moveaxis(dwt, 2, 0)], 0)
-        self.coef = torch.from_numpy(coef.astype(np.float32))
+        self.coef = torch.from_numpy(coef.astype(np.float32)).to(self.device)
         self.sqrt_lp = math.sqrt(lambda_p)
         self.sqrt_lg = math.sqrt(lambda_g)
 
@@ -271,7 +272,7 @@ class GridOperator:
     def _rows_t(self, y: torch.Tensor, c: int) -> torch.Tensor:
         """``M^T y`` for ``y [4, V, C]`` -> flat ``[R^3, C]``."""
         contrib = torch.einsum("kvs,kvc->vsc", self.coef, y)
-        out = torch.zeros(self.r ** 3, c, dtype=y.dtype)
+        out = torch.zeros(self.r ** 3, c, dtype=y.dtype, device=y.device)
         out.index_add_(0, self.idx.reshape(-1), contrib.reshape(-1, c))
         return out
 
@@ -334,6 +335,24 @@ class GridOperator:
         flat += self._rows_t(self._rows(x.reshape(-1, c)), c)
         return out
 
+    def dense_matrix(self) -> torch.Tensor:
+        """``A`` as a dense float64 ``[R^3, R^3]`` matrix (for the coarsest multigrid level):
+        the regulariser applied to unit columns plus the vertex terms' ``8 x 8`` blocks."""
+        n = self.r ** 3
+        cols = []
+        for j0 in range(0, n, 512):
+            k = min(n, j0 + 512) - j0
+            e = torch.zeros(n, k, device=self.device)
+            e[torch.arange(j0, j0 + k), torch.arange(k)] = 1.0
+            cols.append(self._reg(e.reshape(self.r, self.r, self.r, k)).reshape(n, k))
+        dense = torch.cat(cols, 1).double() * self.reg_scale
+        c = self.coef.double()
+        blocks = torch.einsum("kvs,kvt->vst", c, c)  # [V, 8, 8]
+        rows = self.idx[:, :, None].expand(-1, -1, 8).reshape(-1)
+        colsi = self.idx[:, None, :].expand(-1, 8, -1).reshape(-1)
+        dense.index_put_((rows, colsi), blocks.reshape(-1), accumulate=True)
+        return dense
+
     def diagonal(self) -> torch.Tensor:
         """``diag(A)`` as ``[R, R, R, 1]``."""
         r = self.r
@@ -348,6 +367,7 @@ class GridOperator:
         na, nb, nc = np.ix_(ncell, ncell, ncell)
         diag = (a + b + cc) + 2.0 * (na * nb + na * nc + nb * nc)
         out = torch.from_numpy((self.reg_scale * diag).astype(np.float32)).reshape(-1)
+        out = out.to(self.device)
         sq = (self.coef ** 2).sum(0)  # [V, 8]
         out.index_add_(0, self.idx.reshape(-1), sq.reshape(-1))
         return out.reshape(r, r, r, 1)
@@ -379,7 +399,8 @@ def restrict(r: torch.Tensor, resolution: int) -> torch.Tensor:
     ``r [R, R, R, C]`` -> ``[R', R', R', C]``."""
     c = r.shape[-1]
     with torch.enable_grad():
-        x = torch.zeros((resolution,) * 3 + (c,), dtype=r.dtype, requires_grad=True)
+        x = torch.zeros((resolution,) * 3 + (c,), dtype=r.dtype, device=r.device,
+                        requires_grad=True)
         (g,) = torch.autograd.grad(resample(x, r.shape[0]), x, r)
     return g
 
@@ -403,20 +424,14 @@ class MultigridPreconditioner:
                                                                       strict=False)]
         coarse = ops[-1]
         n = coarse.r ** 3
-        cols = []
-        for j0 in range(0, n, 256):  # columns of A in batches (the vertex gather is V x 8 x k)
-            k = min(n, j0 + 256) - j0
-            e = torch.zeros(n, k)
-            e[torch.arange(j0, j0 + k), torch.arange(k)] = 1.0
-            cols.append(coarse.apply(e.reshape(coarse.r, coarse.r, coarse.r, k)).reshape(n, k))
-        dense = torch.cat(cols, 1).double()
+        dense = coarse.dense_matrix()
         dense = 0.5 * (dense + dense.T)
         self.chol = torch.linalg.cholesky(dense)
 
     @staticmethod
     def _lambda_max(op: GridOperator, inv_d: torch.Tensor, gen: torch.Generator,
                     iters: int = 12) -> float:
-        x = torch.rand((op.r,) * 3 + (1,), generator=gen) - 0.5
+        x = (torch.rand((op.r,) * 3 + (1,), generator=gen) - 0.5).to(op.device)
         lam = 1.0
         for _ in range(iters):
             y = inv_d * op.apply(x)
@@ -461,6 +476,10 @@ class MultigridPreconditioner:
 
     def __call__(self, r: torch.Tensor) -> torch.Tensor:
         return self.vcycle(r, 0)
+
+    def at(self, level: int) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The V-cycle started on ``level`` (a preconditioner for that level's system)."""
+        return lambda r: self.vcycle(r, level)
 
 
 def pcg(
@@ -514,11 +533,13 @@ def pcg(
 
 @dataclasses.dataclass
 class SolveStats:
-    """What one solve did: CG ``iterations`` and final worst relative ``residual`` per
+    """What one solve did: finest-level CG ``iterations`` (and the total on coarser levels
+    of the nested start, ``coarse_iterations``) and final worst relative ``residual`` per
     channel chunk, the multigrid ``levels`` (resolutions) and ``setup_s`` (seconds)."""
 
     levels: list[int] = dataclasses.field(default_factory=list)
     iterations: list[int] = dataclasses.field(default_factory=list)
+    coarse_iterations: list[int] = dataclasses.field(default_factory=list)
     residual: list[float] = dataclasses.field(default_factory=list)
     setup_s: float = 0.0
 
@@ -537,8 +558,13 @@ def solve_field(
     smoother_degree: int = 3,
     channel_chunk: int = 24,
     on_iter: Callable[[int], None] | None = None,
+    device: str | torch.device = "cpu",
 ) -> tuple[np.ndarray, SolveStats]:
-    """Solve Eq. (4) for all channels: multigrid-preconditioned CG.
+    """Solve Eq. (4) for all channels: multigrid-preconditioned CG, nested iteration.
+
+    Each level's system is solved to ``tol`` by CG preconditioned with the V-cycle started
+    on that level, from the previous (coarser) level's solution resampled; the coarsest
+    level is solved directly. Only the finest level's iterations are budgeted for progress.
 
     Args:
         grid: the grid (its resolution is the finest level).
@@ -550,17 +576,18 @@ def solve_field(
         smoother_degree: Chebyshev sweeps before and after each coarse correction.
         channel_chunk: channels solved together (memory ~ 12 x chunk x R^3 x 4 bytes).
         on_iter: called with the number of CG iterations just done (for progress bars).
+        device: where the solve runs (``"cpu"`` or a CUDA device).
 
     Returns: ``(X [R, R, R, C] float32 node values, stats)``.
     """
     import time
 
     t0 = time.perf_counter()
-    values_t = torch.as_tensor(np.asarray(values, dtype=np.float32))
-    grads_t = torch.as_tensor(np.asarray(grads, dtype=np.float32))
+    values_t = torch.as_tensor(np.asarray(values, dtype=np.float32)).to(device)
+    grads_t = torch.as_tensor(np.asarray(grads, dtype=np.float32)).to(device)
     c_total = values_t.shape[1]
     levels = level_resolutions(grid.resolution, coarsest)
-    ops = [GridOperator(grid.with_resolution(r), points, lambda_p, lambda_g, lambda_reg)
+    ops = [GridOperator(grid.with_resolution(r), points, lambda_p, lambda_g, lambda_reg, device)
            for r in levels]
     mg = MultigridPreconditioner(ops, degree=smoother_degree)
     stats = SolveStats(levels=levels, setup_s=time.perf_counter() - t0)
@@ -568,18 +595,26 @@ def solve_field(
     chunk = max(1, int(channel_chunk))
     for c0 in range(0, c_total, chunk):
         cs = slice(c0, min(c_total, c0 + chunk))
+        x = mg._coarse_solve(ops[-1].rhs(values_t[:, cs], grads_t[:, cs]))
+        coarse_its = 0
+        for lv in range(len(ops) - 2, 0, -1):
+            b = ops[lv].rhs(values_t[:, cs], grads_t[:, cs])
+            x, n_it, _ = pcg(ops[lv], b, resample(x, ops[lv].r), mg.at(lv), max_iter, tol)
+            coarse_its += n_it
         b = ops[0].rhs(values_t[:, cs], grads_t[:, cs])
+        x0 = resample(x, ops[0].r) if len(ops) > 1 else torch.zeros_like(b)
 
         def cb(it: int, rel: float) -> None:
             if on_iter is not None:
                 on_iter(1)
 
-        x, n_it, rel = pcg(ops[0], b, torch.zeros_like(b), mg, max_iter, tol, cb)
+        x, n_it, rel = pcg(ops[0], b, x0, mg, max_iter, tol, cb)
+        stats.coarse_iterations.append(coarse_its)
         if on_iter is not None and n_it < max_iter:
             on_iter(max_iter - n_it)
         stats.iterations.append(n_it)
         stats.residual.append(rel)
-        out[..., cs] = x.numpy()
+        out[..., cs] = x.cpu().numpy()
         del b, x
     return out, stats
 

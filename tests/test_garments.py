@@ -61,7 +61,12 @@ def test_dress_is_long_and_flared(body):
     g = make_garment(body, GarmentConfig(outfit="dress", resolution=0.04))
     _, joints = canonical_body(body)
     knee_y = joints[[4, 5], 1].mean()
-    assert g.vertices[:, 1].min() < knee_y - 0.03  # below the knee
+    assert g.vertices[:, 1].min() < knee_y - 0.02  # below the knee
+    # fitted (pinned) through the hips, free below them down to the hem
+    assert g.pin[g.hem].max() == 0.0
+    assert g.pin[g.vertices[:, 1] > joints[0, 1]].min() == 1.0
+    free = g.vertices[g.pin == 0, 1]
+    assert free.max() - free.min() > 0.5 * (joints[0, 1] - knee_y)
     hem = g.vertices[g.hem]
     top = g.vertices[g.vertices[:, 1] > g.vertices[:, 1].max() - 0.01]
     assert np.ptp(hem[:, 0]) > np.ptp(top[:, 0])  # wider at the hem than at the top
@@ -92,3 +97,8 @@ def test_bad_outfit_and_resolution(body):
         make_garment(body, GarmentConfig(outfit="cape"))
     with pytest.raises(FiteError, match="resolution"):
         make_garment(body, GarmentConfig(resolution=1.0))
+
+
+def test_tight_suit_is_pinned_everywhere(body):
+    g = make_garment(body, GarmentConfig(outfit="tight", resolution=0.05))
+    assert g.pin.min() >= 0.5 and (g.pin == 1.0).any()

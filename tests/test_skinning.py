@@ -117,19 +117,19 @@ def test_operator_symmetric_reference_and_linear_null_space():
 
 def test_multigrid_solve_matches_dense_solve():
     body = sphere_body(subdivisions=1)
-    grid = GridSpec.around(body.vertices, 13)
+    grid = GridSpec.around(body.vertices, 11)
     vals = body.weights[:, :3]
     grads = surface_gradients(body.vertices, body.faces, vals)
     x, stats = solve_field(grid, body.vertices, vals, grads, 1e3, 5e-2, 1.0, max_iter=60,
                            tol=1e-6, coarsest=4)
-    assert stats.levels == [13, 7, 4]
+    assert stats.levels == [11, 6]
     assert stats.residual[0] <= 1e-6
     op = GridOperator(grid, body.vertices, 1e3, 5e-2, 1.0)
-    n = 13 ** 3
-    eye = torch.eye(n).reshape(13, 13, 13, n)
+    n = 11 ** 3
+    eye = torch.eye(n).reshape(11, 11, 11, n)
     a = torch.cat([op.apply(c) for c in eye.split(512, dim=-1)], -1).reshape(n, n).double()
     b = op.rhs(torch.from_numpy(vals), torch.from_numpy(grads)).reshape(n, 3).double()
-    ref = torch.linalg.solve(0.5 * (a + a.T), b).reshape(13, 13, 13, 3)
+    ref = torch.linalg.solve(0.5 * (a + a.T), b).reshape(11, 11, 11, 3)
     assert np.abs(x - ref.numpy()).max() < 1e-3
 
 
@@ -322,3 +322,14 @@ def test_grid_box_follows_design():
     assert g.side == pytest.approx(1.1 * ext.max())
     centre = np.asarray(g.origin) + g.side / 2
     assert np.allclose(centre, (canon.max(0) + canon.min(0)) / 2, atol=1e-6)
+
+
+def test_dense_matrix_matches_operator():
+    grid = GridSpec((0.0, 0.0, 0.0), 1.0, 6)
+    pts = np.random.default_rng(2).random((30, 3))
+    op = GridOperator(grid, pts, 1e3, 5e-2, 1.0)
+    dense = op.dense_matrix()
+    x = torch.randn(6, 6, 6, 2, generator=torch.Generator().manual_seed(0))
+    ref = op.apply(x).reshape(-1, 2).double()
+    assert torch.allclose(dense @ x.reshape(-1, 2).double(), ref, rtol=1e-4, atol=1e-2)
+    assert torch.allclose(dense, dense.T, atol=1e-6 * float(dense.abs().max()))

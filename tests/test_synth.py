@@ -15,8 +15,8 @@ def test_tiny_simulation_writes_valid_frames(tmp_path):
 
     body = stand_in_body(0.035)
     cfg = SynthConfig(outfit="skirt", motions=("walk", "squat"), frames=3, points=500,
-                      resolution=0.07, settle_frames=2, blend_frames=2, quality=3,
-                      interp_every=3)
+                      resolution=0.07, settle_frames=2, blend_frames=2, lead_frames=2,
+                      quality=3, interp_every=3)
     timing = generate_subject(tmp_path / "subj", cfg, body=body)
     assert timing["frames"] == 6 and timing["sim_s_per_frame"] > 0
     subj = open_subject(tmp_path / "subj")
@@ -37,5 +37,19 @@ def test_tiny_simulation_writes_valid_frames(tmp_path):
     assert subj.info.outfit == "skirt"
     st = subject_stats(tmp_path / "subj")
     assert st["frames"] == 6 and st["max_garment_body_distance"] < 0.3
+    assert set(st["max_distance_by_motion"]) == {"walk", "squat"}
+    assert max(st["max_distance_by_motion"].values()) == st["max_garment_body_distance"]
+    assert "hem_walk_ok" not in st  # only the dress must swing
+    timing_frames = read_toml(tmp_path / "subj" / "synth_timing.toml")["warmup_frames"]
+    assert timing_frames == 2 * (2 + 2 + 2)  # settle + blend + lead per motion
     assert st["garment_samples"] > 0 and st["inside_fraction"] < 0.02
     assert set(st["hem_motion"]) == {"walk", "squat"}
+
+
+def test_outfit_defaults():
+    from fite_blender.synth import SynthConfig, synth_config
+
+    assert synth_config("dress") == SynthConfig()
+    tight = synth_config("tight", frames=5)
+    assert tight.outfit == "tight" and tight.frames == 5
+    assert tight.pin_stiffness > SynthConfig().pin_stiffness and tight.mass < SynthConfig().mass

@@ -68,6 +68,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     fs.add_argument("--json", action="store_true")
     fs.set_defaults(func=cmd_fit_scan)
 
+    pm = asub.add_parser(
+        "posmap", help="write one frame's four posmaps as a PNG (for inspection)",
+        description="Rasterise the template's four views once and write the posmaps of one "
+                    "frame of a motion (root rotation removed) side by side as a PNG.")
+    pm.add_argument("--template", required=True, type=Path, help="template .npz")
+    pm.add_argument("--motion", default="walk", help="motion file, folder or built-in name")
+    pm.add_argument("--frame", type=int, default=0)
+    pm.add_argument("--resolution", type=int, default=256)
+    pm.add_argument("--out", required=True, type=Path, help="PNG path")
+    pm.set_defaults(func=cmd_posmap)
+
     be = asub.add_parser(
         "bench", help="inference speed per frame, decoder efficiency, posmap gather speed-up",
         description="One JSON line per profile and point count: per-frame inference time, "
@@ -132,6 +143,24 @@ def cmd_fit_scan(args: argparse.Namespace) -> int:
         print_json({"run": str(args.out), **rec})
     else:
         print(f"fitted run {args.out}: step {rec.get('step')}, loss {rec.get('loss')}")
+    return 0
+
+
+def cmd_posmap(args: argparse.Namespace) -> int:
+    from fite_core.motion import load_motion
+    from fite_core.posmap import PosmapConfig, PosmapRenderer, save_posmap_png
+    from fite_core.template import ClothedTemplate
+
+    tpl = ClothedTemplate.load(args.template)
+    seq = load_motion(args.motion)
+    if not 0 <= args.frame < seq.num_frames:
+        raise FiteError("frame out of range", field="--frame",
+                        expected=f"0..{seq.num_frames - 1}", found=str(args.frame))
+    renderer = PosmapRenderer(tpl, PosmapConfig(resolution=args.resolution))
+    pm = renderer.posmaps(seq.poses[args.frame])[0]
+    save_posmap_png(args.out, pm, mask=renderer.tri_id >= 0)
+    print_json({"out": str(args.out), "resolution": args.resolution,
+                "coverage": round(renderer.coverage(), 4), "frame": args.frame})
     return 0
 
 
