@@ -52,8 +52,8 @@ from fite_core.skinning_solve import (
 from fite_core.template import body_in_canonical_pose
 
 FIELD_FORMAT = "fite-skinning-field-1"
-DEFAULT_RESOLUTION = 128
-_QUERY_CHUNK = 1 << 16
+DEFAULT_RESOLUTION = 96
+_QUERY_CHUNK = 1 << 18
 
 
 @dataclasses.dataclass
@@ -188,7 +188,7 @@ class SkinningField:
     def _corner_offsets(self, device: torch.device) -> torch.Tensor:
         r = self.grid.resolution
         return torch.tensor([((c >> 2 & 1) * r + (c >> 1 & 1)) * r + (c & 1) for c in range(8)],
-                            dtype=torch.int64, device=device)
+                            dtype=torch.int32, device=device)
 
     def to(self, device: str | torch.device) -> SkinningField:
         """Move the grid to ``device`` (in place); returns ``self``."""
@@ -200,14 +200,15 @@ class SkinningField:
 
     # ---------------------------------------------------------------- queries
     def _stencil(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``p [N,3]`` -> (flat corner ids ``[N,8]``, fractions ``[N,3]``, inside ``[N,3]``)."""
+        """``p [N,3]`` -> (flat corner ids ``[N,8]`` int32, fractions ``[N,3]``, inside
+        ``[N,3]``)."""
         r = self.grid.resolution
-        u = (p - self._origin) / self.grid.spacing
+        u = (p - self._origin) * (1.0 / self.grid.spacing)
         inside = (u > 0) & (u < r - 1)
         u = u.clamp(0.0, r - 1.0)
         i0 = u.detach().floor().clamp_(max=r - 2)
         f = u - i0
-        i0 = i0.long()
+        i0 = i0.int()
         base = (i0[:, 0] * r + i0[:, 1]) * r + i0[:, 2]
         return base[:, None] + self._corner, f, inside
 
@@ -224,8 +225,9 @@ class SkinningField:
     def _query_flat(self, p: torch.Tensor) -> torch.Tensor:
         idx, f, _ = self._stencil(p)
         w = self._corner_weights(f)
-        vals = self.values.view(-1, NUM_JOINTS)[idx]  # [N, 8, 24]
-        return torch.bmm(w[:, None, :], vals)[:, 0]
+        # a fused gather + weighted sum of the 8 corner rows (differentiable in ``w``)
+        return F.embedding_bag(idx, self.values.view(-1, NUM_JOINTS), per_sample_weights=w,
+                               mode="sum")
 
     def query(self, points: torch.Tensor | np.ndarray) -> torch.Tensor:
         """Weights at canonical points: ``[N, 3]`` or ``[B, N, 3]`` -> ``[..., N, 24]``.
@@ -260,9 +262,12 @@ class SkinningField:
             dz = wx[:, :, None, None] * wy[:, None, :, None] * sgn[None, None, None, :]
             dw = torch.stack([dx.expand_as(w), dy.expand_as(w), dz.expand_as(w)], -1)
             dw = dw.reshape(-1, 8, 3) * (inside.float() / self.grid.spacing)[:, None, :]
-            vals = self.values.view(-1, NUM_JOINTS)[idx]  # [N, 8, 24]
-            ws.append(torch.bmm(w.reshape(-1, 1, 8), vals)[:, 0])
-            js.append(torch.einsum("nsc,nsa->nca", vals, dw))
+            table = self.values.view(-1, NUM_JOINTS)
+            ws.append(F.embedding_bag(idx, table, per_sample_weights=w.reshape(-1, 8),
+                                      mode="sum"))
+            js.append(torch.stack([
+                F.embedding_bag(idx, table, per_sample_weights=dw[:, :, a].contiguous(),
+                                mode="sum") for a in range(3)], -1))
         return (torch.cat(ws).reshape(*lead, NUM_JOINTS),
                 torch.cat(js).reshape(*lead, NUM_JOINTS, 3))
 
@@ -405,13 +410,13 @@ def build_diffused_field(
     """Solve the diffused skinning field of ``body`` (paper A.2) in canonical space.
 
     Along-surface gradients of the 24 channels at the canonical vertices (Eq. (3)), the
-    coarse-to-fine solve of Eq. (4)-(5) on the grid of DESIGN.md section 6, clip to [0, 1],
-    renormalise. ``body_spec`` (``"open"`` or a path) is recorded so that checks can reload
+    solve of Eq. (4)-(5) on the grid of DESIGN.md section 6 (multigrid-preconditioned CG,
+    :func:`fite_core.skinning_solve.solve_field`), clip to [0, 1], renormalise. ``body_spec`` (``"open"`` or a path) is recorded so that checks can reload
     the body.
     """
     config = config or DiffusedFieldConfig()
     config.validate()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     canon = body_in_canonical_pose(body).astype(np.float64)
     grads = surface_gradients(canon, body.faces, body.weights, config.gradient_mode)
     grid = GridSpec.around(canon, config.resolution, config.box_scale)
@@ -445,6 +450,8 @@ def build_diffused_field(
         "body_name": body.name,
         "config": dataclasses.asdict(config),
         "solve_seconds": round(time.perf_counter() - t0, 3),
+        "solve_cpu_seconds": round(time.process_time() - c0, 3),
+        "load_average": round(os.getloadavg()[0], 2),
         "levels": stats.levels,
         "iterations": stats.iterations,
         "coarse_iterations": stats.coarse_iterations,
@@ -629,6 +636,8 @@ def bench_skinning(resolutions: Sequence[int], body: BodyModel | None = None,
         rows.append({
             "resolution": res,
             "solve_s": round(solve_s, 2),
+            "solve_cpu_s": field.meta["solve_cpu_seconds"],
+            "iterations": field.meta["iterations"],
             "peak_rss_mb": round(rss, 1),
             "surface_l1": round(chk["surface_l1"], 5),
             "max_jump": round(chk["max_jump"], 5),

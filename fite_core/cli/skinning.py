@@ -68,6 +68,8 @@ def _build(args: argparse.Namespace) -> int:
     field.save(args.out)
     summary = {"out": str(args.out), "field_id": field.field_id, "body_id": field.body_id,
                "resolution": field.resolution, "solve_s": field.meta["solve_seconds"],
+               "solve_cpu_s": field.meta["solve_cpu_seconds"],
+               "load_average": field.meta["load_average"],
                "iterations": field.meta["iterations"], "residual": field.meta["residual"],
                "file_mb": round(args.out.stat().st_size / 2**20, 2)}
     if args.json:
