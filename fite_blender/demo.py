@@ -79,6 +79,8 @@ def export_avatar(run_dir: Path, subject_dir: Path, out_dir: Path, recipe: DemoR
     ck = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)
     keep = {k: v for k, v in ck.items() if k in ("format", "nets", "subjects", "point_index",
                                                   "features", "step", "config")}
+    # inference only: no optimiser state, network weights in float16 (loading casts back)
+    keep["nets"] = {k: v.half() if v.is_floating_point() else v for k, v in ck["nets"].items()}
     torch.save(keep, tmp / "checkpoint.pt")
     shutil.copy2(run_dir / "config.toml", tmp / "config.toml")
     shutil.copytree(run_dir / "templates", tmp / "templates")
@@ -214,6 +216,32 @@ def _stitch(pngs: list[Path], out: Path) -> None:
     tmp.replace(out)
 
 
+def point_radius(obj: Any, coverage: float = 0.7) -> float:
+    """A splat radius that closes the surface: ``coverage`` x the mean point spacing,
+    estimated from the points' bounding box area over their count."""
+    n = max(1, len(obj.data.vertices))
+    co = np.empty(n * 3, np.float32)
+    obj.data.vertices.foreach_get("co", co)
+    ext = np.ptp(co.reshape(-1, 3), axis=0)
+    area = 2.0 * (ext[0] * ext[1] + ext[1] * ext[2] + ext[0] * ext[2])
+    return float(coverage * np.sqrt(area / n) / 2.0)
+
+
+def set_point_radius(radius: float) -> None:
+    """Set the Radius default of the extension's Mesh-to-Points node group."""
+    import bpy
+
+    from fite_blender.avatar_object import NODE_GROUP
+
+    group = bpy.data.node_groups.get(NODE_GROUP)
+    if group is not None:
+        group.interface.items_tree["Radius"].default_value = radius
+        for obj in bpy.data.objects:
+            for mod in obj.modifiers:
+                if mod.type == "NODES" and mod.node_group == group:
+                    mod[group.interface.items_tree["Radius"].identifier] = radius
+
+
 def run_demo(avatar_dir: Path, out_dir: Path, strip_frames: int = 4, samples: int = 8,
              height: int = 360, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Pose the avatar with its held-out motion in headless Blender and write the outputs."""
@@ -247,8 +275,10 @@ def run_demo(avatar_dir: Path, out_dir: Path, strip_frames: int = 4, samples: in
     try:
         context = bpy.context
         scene = context.scene
-        arm = operators.import_motion(context, motion_path, "open", ground=False)
+        arm = operators.import_motion(context, motion_path, "open", ground=False,
+                                      with_mesh=False)
         obj = operators.load_avatar_onto(context, avatar_dir, arm, "POINTS", 0)
+        set_point_radius(point_radius(obj))
         log(f"avatar: {len(obj.data.vertices)} points, frames {scene.frame_start}.."
             f"{scene.frame_end}")
         job = BakeJob(context, obj, BakeSettings(scene.frame_start, scene.frame_end,

@@ -21,6 +21,7 @@ from typing import Protocol
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from fite_core.body import NUM_JOINTS, BodyModel
@@ -51,10 +52,17 @@ class WeightField(Protocol):
 
 @dataclasses.dataclass
 class NetworkConfig:
-    """The occupancy MLP (SNARF's shape network, DESIGN.md section 7).
+    """The occupancy network (SNARF's shape network, DESIGN.md section 7).
 
     ``depth`` hidden layers of ``width``, softplus (beta 100) activations, the input point and
     the pose embedding concatenated again at layer ``skip_layer``; geometric (sphere) init.
+
+    ``grid_res > 0`` adds a learned dense feature grid (the CPU profile's choice): ``grid_levels``
+    cubes of ``grid_channels`` features at ``grid_res / 2^l`` cells per side over the
+    normalised box ``[-grid_extent, grid_extent]^3``, sampled trilinearly at the canonical
+    point and concatenated to the first layer's input, whose grid columns start at zero (so the
+    initial shape is still the geometric-init sphere). The grid learns ``grid_lr_mult`` times
+    faster than the MLP. The pose condition is unchanged.
     """
 
     width: int = 256
@@ -66,6 +74,16 @@ class NetworkConfig:
     init_radius: float = 0.5
     softplus_beta: float = 100.0
     logit_scale: float = 10.0
+    grid_res: int = 0
+    grid_channels: int = 8
+    grid_levels: int = 2
+    grid_extent: float = 1.25
+    grid_init: float = 0.1
+    grid_lr_mult: float = 10.0
+
+    @property
+    def grid_dim(self) -> int:
+        return self.grid_channels * self.grid_levels if self.grid_res > 0 else 0
 
 
 class OccupancyNetwork(nn.Module):
@@ -88,9 +106,16 @@ class OccupancyNetwork(nn.Module):
         self.register_buffer("scale", torch.tensor(float(scale), dtype=torch.float32))
         self.cond_embed = nn.Linear(NUM_JOINTS * 3 - 3, c.cond_dim)
         extra = 3 + c.cond_dim
+        self.grids = nn.ParameterList()
+        if c.grid_res > 0:
+            g = torch.Generator().manual_seed(1)
+            for lv in range(c.grid_levels):
+                r = max(2, c.grid_res // 2 ** lv)
+                self.grids.append(nn.Parameter(
+                    c.grid_init * torch.randn(1, c.grid_channels, r, r, r, generator=g)))
         layers = []
         for i in range(c.depth + 1):
-            d_in = 3 if i == 0 else c.width
+            d_in = 3 + c.grid_dim if i == 0 else c.width
             d_out = 1 if i == c.depth else (c.width - extra if i + 1 == c.skip_layer
                                             else c.width)
             lin = nn.Linear(d_in, d_out)
@@ -111,9 +136,31 @@ class OccupancyNetwork(nn.Module):
             else:
                 nn.init.normal_(lin.weight, 0.0, math.sqrt(2.0) / math.sqrt(d_out))
                 nn.init.zeros_(lin.bias)
+                if i == 0 and c.grid_dim:
+                    lin.weight[:, 3:] = 0.0  # grid features start without effect
                 if i == c.skip_layer:
                     # the pose-embedding columns start at zero: the initial shape is pose-free
                     lin.weight[:, d_in - c.cond_dim:] = 0.0
+
+    def grid_features(self, xn: torch.Tensor) -> torch.Tensor:
+        """Trilinear grid features ``[..., grid_dim]`` at normalised points ``xn [..., 3]``
+        (border clamp outside the grid)."""
+        lead = xn.shape[:-1]
+        q = (xn.reshape(1, -1, 1, 1, 3) / self.config.grid_extent).flip(-1)  # (x,y,z)->(W,H,D)
+        feats = [F.grid_sample(g, q, mode="bilinear", padding_mode="border",
+                               align_corners=True).reshape(g.shape[1], -1).T
+                 for g in self.grids]
+        return torch.cat(feats, -1).reshape(*lead, -1)
+
+    def param_groups(self, lr: float) -> list[dict]:
+        """Adam parameter groups: the grids at ``lr * grid_lr_mult``, the rest at ``lr``."""
+        grid_ids = {id(p) for p in self.grids}
+        rest = [p for p in self.parameters() if id(p) not in grid_ids]
+        groups = [{"params": rest, "lr": lr, "lr_mult": 1.0}]
+        if len(self.grids):
+            groups.append({"params": list(self.grids), "lr": lr * self.config.grid_lr_mult,
+                           "lr_mult": self.config.grid_lr_mult})
+        return groups
 
     def embed(self, cond: torch.Tensor) -> torch.Tensor:
         """``cond [..., 69]`` -> embedding ``[..., cond_dim]``."""
@@ -132,7 +179,7 @@ class OccupancyNetwork(nn.Module):
             cond_emb = self.embed(cond)
         xn = (x - self.center) / self.scale
         cond_emb = cond_emb.expand(*xn.shape[:-1], cond_emb.shape[-1])
-        h = xn
+        h = torch.cat([xn, self.grid_features(xn)], -1) if len(self.grids) else xn
         last = len(self.layers) - 1
         for i, lin in enumerate(self.layers):
             if i == self.config.skip_layer:

@@ -16,6 +16,7 @@ import hashlib
 import json
 import math
 import time
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -82,6 +83,12 @@ class TemplateTrainConfig:
     cond_dim: int = 8
     weight_norm: bool = False
     logit_scale: float = 10.0
+    init_radius: float = 0.5
+    softplus_beta: float = 100.0
+    grid_res: int = 0
+    grid_channels: int = 8
+    grid_levels: int = 2
+    grid_lr_mult: float = 10.0
     steps: int = 3000
     batch_frames: int = 4
     points_per_frame: int = 1500
@@ -96,6 +103,7 @@ class TemplateTrainConfig:
     focus_sigma: float = 0.01
     pool_draws: int = 2
     max_train_frames: int = 0
+    train_motions: tuple = ()
     soft_blend: float = 5.0
     init_bones: tuple = TRAIN_INIT_BONES
     max_search_steps: int = 50
@@ -119,7 +127,10 @@ class TemplateTrainConfig:
     def network(self) -> NetworkConfig:
         return NetworkConfig(width=self.width, depth=self.depth, skip_layer=self.skip_layer,
                              cond_dim=self.cond_dim, weight_norm=self.weight_norm,
-                             logit_scale=self.logit_scale)
+                             logit_scale=self.logit_scale, init_radius=self.init_radius,
+                             softplus_beta=self.softplus_beta, grid_res=self.grid_res,
+                             grid_channels=self.grid_channels, grid_levels=self.grid_levels,
+                             grid_lr_mult=self.grid_lr_mult)
 
     def search(self) -> SearchConfig:
         return SearchConfig(max_steps=self.max_search_steps, cvg_thresh=self.cvg_thresh,
@@ -177,6 +188,7 @@ def load_run_config(run_dir: str | Path) -> TemplateTrainConfig:
     path = Path(run_dir) / CONFIG_FILE
     cfg = config_from_dict(TemplateTrainConfig, read_toml(path), path)
     cfg.init_bones = tuple(int(b) for b in cfg.init_bones)
+    cfg.train_motions = tuple(str(m) for m in cfg.train_motions)
     return cfg
 
 
@@ -243,6 +255,21 @@ def hand_focus_points(body: BodyModel, pose: np.ndarray, transl: np.ndarray,
     return posed[idx]
 
 
+def frame_seed(name: str, offset: int = 0) -> int:
+    """A frame's sample seed from its file name (stable when the frame selection changes):
+    ``offset`` (the split's base, e.g. 10 000 for evaluation frames) plus a name hash."""
+    return int(offset // 10_000) * 10_000 + zlib.crc32(name.encode()) % 10_000
+
+
+def filter_motions(paths: list[Path], motions: tuple | list) -> list[Path]:
+    """Frames whose name starts with one of ``motions`` (``walk`` keeps ``walk_0003.npz``);
+    all frames when ``motions`` is empty."""
+    if not motions:
+        return paths
+    keep = tuple(f"{m}_" for m in motions) + tuple(motions)
+    return [p for p in paths if p.stem.startswith(keep)]
+
+
 def _select_frames(paths: list[Path], limit: int) -> list[Path]:
     if limit and len(paths) > limit:
         keep = np.linspace(0, len(paths) - 1, limit).round().astype(int)
@@ -256,6 +283,7 @@ def build_frame_pool(subject: Any, path: Path, index: int, body: BodyModel, fiel
                      drop_invalid: bool = True) -> tuple[FramePool, dict[str, float]]:
     """Samples (and correspondences) of one frame, from ``cache_dir`` when present."""
     frame = subject.load_frame(path)
+    index = frame_seed(path.name, index)
     key = hashlib.sha1(f"{cfg.data_key()}:{path.name}:{index}:{n_draws}:{init_bones}:"
                        f"{sample_cfg.key()}:{getattr(field, 'field_id', '')}".encode()
                        ).hexdigest()[:16]
@@ -426,7 +454,7 @@ def train_step(net: OccupancyNetwork, opt: torch.optim.Optimizer, pools: list[Fr
     """One optimisation step; returns ``(loss, batch_iou)``."""
     (xc, valid, occ, slot), fidx = _batch(pools, cfg, step, net, field, init_bones, device)
     for group in opt.param_groups:
-        group["lr"] = lr_at(cfg, step)
+        group["lr"] = lr_at(cfg, step) * group.get("lr_mult", 1.0)
     conds = torch.stack([pools[i].cond for i in fidx.tolist()]).to(device)
     emb = net.embed(conds)[slot]
     logits = candidate_logits(net, xc, valid, emb)
@@ -510,7 +538,8 @@ def train_template(
     device = default_device()
     subject = open_subject(subject_dir)
     body = subject.load_body()
-    paths = _select_frames(subject.frame_paths("train"), cfg.max_train_frames)
+    paths = _select_frames(filter_motions(subject.frame_paths("train"), cfg.train_motions),
+                           cfg.max_train_frames)
     if not paths:
         raise FiteError("the subject has no training frames", path=subject.root / "train",
                         expected="one or more *.npz frames", found="none")
@@ -548,7 +577,7 @@ def train_template(
     stats["pool_points"] = float(sum(p.points.shape[0] for p in pools))
 
     net = build_network(cfg, body).to(device)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam(net.param_groups(cfg.lr), lr=cfg.lr)
     step, elapsed = 0, 0.0
     if ckpt is not None:
         net.load_state_dict(ckpt["model"])
