@@ -291,6 +291,8 @@ def run_demo(avatar_dir: Path, out_dir: Path, strip_frames: int = 4, samples: in
         for o in avatar_objects(scene):
             bpy.data.objects.remove(o, do_unlink=True)
         batch.setup_render(scene, height, samples)
+        scene.camera.data.lens = 60  # frame the figure, not the room
+        scene.camera.location = (0.0, -4.2, 0.92)
         n = scene.frame_end - scene.frame_start + 1
         picks = sorted({scene.frame_start + round(i * (n - 1) / max(1, strip_frames - 1))
                         for i in range(strip_frames)})

@@ -411,8 +411,8 @@ def build_diffused_field(
 
     Along-surface gradients of the 24 channels at the canonical vertices (Eq. (3)), the
     solve of Eq. (4)-(5) on the grid of DESIGN.md section 6 (multigrid-preconditioned CG,
-    :func:`fite_core.skinning_solve.solve_field`), clip to [0, 1], renormalise. ``body_spec`` (``"open"`` or a path) is recorded so that checks can reload
-    the body.
+    :func:`fite_core.skinning_solve.solve_field`), clip to [0, 1], renormalise.
+    ``body_spec`` (``"open"`` or a path) is recorded so that checks can reload the body.
     """
     config = config or DiffusedFieldConfig()
     config.validate()

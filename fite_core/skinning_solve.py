@@ -19,11 +19,14 @@ metres, so its value does not depend on the resolution. With a body of ~13k vert
 value term outweighs the regulariser above a length scale of about 5 mm.
 
 The normal equations ``A X = B`` are SPD (the value term pins the linear null space) and the
-matrix is shared by every channel. They are solved coarse to fine: a fine-enough coarsest
-grid is solved by Jacobi-preconditioned CG to a tight tolerance, its solution is trilinearly
-resampled onto the next grid as the starting guess, and so on up to the requested
-resolution. Everything is matrix-free torch (slicing for the stencils, gather/scatter for the
-vertex terms), all channels of a chunk at once.
+matrix is shared by every channel. They are solved by CG preconditioned with a geometric
+multigrid V-cycle (the same energy rediscretised on grids of about R/2, R/4, ... down to
+about 16^3, Chebyshev smoothing, dense Cholesky on the coarsest grid), by nested iteration
+(each level's solution, resampled, starts the next finer level). Everything is matrix-free
+torch (the Hessian operator as two depthwise 3x3x3 Laplacian convolutions plus a boundary
+correction, gather/scatter for the vertex terms), all channels of a chunk at once.
+Measured on the open body at 64^3: about 8 finest-level iterations to a relative residual of
+1e-4 (Jacobi-preconditioned CG is still far off after 300).
 """
 
 from __future__ import annotations
@@ -423,7 +426,6 @@ class MultigridPreconditioner:
         self.lmax = [self._lambda_max(op, d, gen) for op, d in zip(ops[:-1], self.inv_diag,
                                                                       strict=False)]
         coarse = ops[-1]
-        n = coarse.r ** 3
         dense = coarse.dense_matrix()
         dense = 0.5 * (dense + dense.T)
         self.chol = torch.linalg.cholesky(dense)

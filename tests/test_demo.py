@@ -1,0 +1,101 @@
+"""The main job end to end on a tiny avatar: export, pose in Blender, bake, render, score;
+then the saved .blend plays in a fresh process that cannot import fite_core."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.bpy
+
+PLAYBACK = r"""
+import importlib.abc, json, sys
+
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("fite_core", "fite_blender"):
+            raise ImportError(f"{name} is blocked in this process")
+        return None
+
+sys.meta_path.insert(0, Block())
+import bpy
+
+bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+scene = bpy.context.scene
+obj = next(o for o in scene.objects if o.get("fite_baked"))
+out = {}
+for f in (scene.frame_start, scene.frame_end):
+    scene.frame_set(f)
+    ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    mesh = ev.to_mesh()
+    out[str(f)] = [list(v.co) for v in mesh.vertices][:50]
+    ev.to_mesh_clear()
+try:
+    import fite_core  # noqa: F401
+    out["fite_core_importable"] = True
+except ImportError:
+    out["fite_core_importable"] = False
+print("RESULT" + json.dumps(out))
+"""
+
+
+def _tiny_subject(root: Path, body, frames: int = 4) -> Path:
+    """A subject folder whose 'scans' are the posed open body (enough for export)."""
+    from fite_core.lbs import pose_body
+    from fite_core.motion import procedural_motion
+    from fite_core.scans import ScanFrame, SubjectInfo, write_frame, write_subject_info
+    from fite_core.template import face_normals, sample_mesh_surface
+
+    subj = root / "subject"
+    (subj / "test").mkdir(parents=True)
+    write_subject_info(subj, SubjectInfo(name="tiny", outfit="none"))
+    seq = procedural_motion("twist", frames, seed=0)
+    names = []
+    for i in range(frames):
+        v = pose_body(body, seq.poses[i:i + 1], seq.transl[i:i + 1]).vertices[0].numpy()
+        pts, fidx, _ = sample_mesh_surface(v, body.faces, 500, seed=i)
+        name = f"twist_{i:04d}"
+        write_frame(subj / "test" / f"{name}.npz", ScanFrame(
+            name, seq.poses[i], seq.transl[i], v, body.faces, pts,
+            face_normals(v, body.faces)[fidx]))
+        names.append(name)
+    (subj / "splits.toml").write_text(
+        "interpolation = []\nextrapolation = [" + ", ".join(f'"{n}"' for n in names) + "]\n")
+    return subj
+
+
+def test_demo_end_to_end_and_blend_plays_without_fite_core(tmp_path):
+    from test_blender_extension import make_tiny_run
+
+    from fite_blender.demo import HOLDOUT_FILE, DemoRecipe, export_avatar, run_demo
+    from fite_core.body import load_body
+
+    body = load_body("open")
+    run = make_tiny_run(tmp_path)
+    subject = _tiny_subject(tmp_path, body)
+    avatar_dir = tmp_path / "avatar"
+    export_avatar(run, subject, avatar_dir, DemoRecipe(holdout="twist", holdout_points=300))
+    assert (avatar_dir / HOLDOUT_FILE).exists() and (avatar_dir / "recipe.toml").exists()
+    assert not (avatar_dir.with_name("avatar.tmp")).exists()
+
+    out = tmp_path / "demo_out"
+    result = run_demo(avatar_dir, out, strip_frames=2, samples=1, height=48)
+    for key in ("blend", "pc2", "preview", "metrics"):
+        assert Path(result[key]).is_file(), key
+    assert result["frames"] == 4 and len(list(Path(result["ply_dir"]).glob("*.ply"))) == 4
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["frames"] == 4
+    for variant in ("fite", "lbs_template"):
+        assert np.isfinite(metrics[variant]["d_cham_x1e5"]) and 0 <= metrics[variant]["s_cos"] <= 1
+
+    proc = subprocess.run([sys.executable, "-c", PLAYBACK, result["blend"]], capture_output=True,
+                          text=True, timeout=120, cwd=tmp_path)
+    line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT")), None)
+    assert line is not None, proc.stdout + proc.stderr
+    played = json.loads(line[len("RESULT"):])
+    assert played["fite_core_importable"] is False
+    first, last = np.array(played["1"]), np.array(played["4"])
+    assert first.shape == last.shape and np.abs(first - last).max() > 1e-3
