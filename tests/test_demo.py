@@ -26,6 +26,9 @@ import bpy
 bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
 scene = bpy.context.scene
 obj = next(o for o in scene.objects if o.get("fite_baked"))
+for mod in obj.modifiers:  # read the cached vertices, before Mesh to Points
+    if mod.type == "NODES":
+        mod.show_viewport = False
 out = {}
 for f in (scene.frame_start, scene.frame_end):
     scene.frame_set(f)
@@ -91,8 +94,8 @@ def test_demo_end_to_end_and_blend_plays_without_fite_core(tmp_path):
     for variant in ("fite", "lbs_template"):
         assert np.isfinite(metrics[variant]["d_cham_x1e5"]) and 0 <= metrics[variant]["s_cos"] <= 1
 
-    proc = subprocess.run([sys.executable, "-c", PLAYBACK, result["blend"]], capture_output=True,
-                          text=True, timeout=120, cwd=tmp_path)
+    proc = subprocess.run([sys.executable, "-c", PLAYBACK, result["blend"]],
+                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
     line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT")), None)
     assert line is not None, proc.stdout + proc.stderr
     played = json.loads(line[len("RESULT"):])
