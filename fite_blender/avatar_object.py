@@ -249,10 +249,18 @@ def new_points_mesh(name: str, points: np.ndarray, normals: np.ndarray | None) -
 
 
 def new_faces_mesh(name: str, vertices: np.ndarray, faces: np.ndarray) -> Any:
+    """A triangle mesh from ``vertices [V,3]`` and ``faces [F,3]``, filled in bulk."""
+    verts = np.ascontiguousarray(vertices, np.float32).reshape(-1, 3)
+    tris = np.ascontiguousarray(faces, np.int32).reshape(-1, 3)
     mesh = bpy.data.meshes.new(name)
-    mesh.from_pydata(np.asarray(vertices, np.float64).tolist(), [],
-                     np.asarray(faces, np.int64).tolist())
-    mesh.update()
+    mesh.vertices.add(len(verts))
+    mesh.vertices.foreach_set("co", verts.reshape(-1))
+    mesh.loops.add(tris.size)
+    mesh.loops.foreach_set("vertex_index", tris.reshape(-1))
+    mesh.polygons.add(len(tris))
+    mesh.polygons.foreach_set("loop_start", np.arange(0, tris.size, 3, dtype=np.int32))
+    mesh.update(calc_edges=True)
+    mesh.validate()
     return mesh
 
 

@@ -2,8 +2,8 @@
 
 For every frame of a range: set the frame (the live handler poses the avatar), read the
 object's vertices (object space = body space) and normals. At the end: one PC2 point
-cache (``fite_core.pointcache.write_pc2``, or the writer below when that module is absent)
-driving a Mesh Cache modifier on a copy of the object, which has no handler; optionally
+cache (``fite_core.pointcache.write_pc2``) driving a Mesh Cache modifier on a copy of the
+object, which has no handler; optionally
 one PLY per frame (points + normals) and an Alembic file of the baked copy.
 
 A :class:`BakeJob` bakes one frame per :meth:`BakeJob.step`, so the modal operator keeps
@@ -13,7 +13,6 @@ Blender responsive and Esc can cancel between frames; background mode loops dire
 from __future__ import annotations
 
 import dataclasses
-import struct
 from pathlib import Path
 from typing import Any
 
@@ -29,62 +28,21 @@ from .avatar_object import (
     is_avatar_object,
 )
 
-PC2_MAGIC = b"POINTCACHE2\0"
-
-
-def write_pc2_fallback(path: str | Path, frames: np.ndarray, start: float = 0.0,
-                       sample_rate: float = 1.0) -> None:
-    """PC2: 12-byte magic, int32 version 1, int32 points, float32 start, float32 rate,
-    int32 samples, then float32 ``[T, N, 3]`` little-endian."""
-    from fite_core.fileio import write_bytes_atomic
-
-    frames = np.ascontiguousarray(frames, dtype="<f4")
-    t, n = frames.shape[:2]
-    head = PC2_MAGIC + struct.pack("<iiffi", 1, n, float(start), float(sample_rate), t)
-    write_bytes_atomic(path, head + frames.tobytes())
-
-
-def read_pc2_fallback(path: str | Path) -> np.ndarray:
-    data = Path(path).read_bytes()
-    if data[:12] != PC2_MAGIC:
-        from fite_core.errors import FiteError
-
-        raise FiteError("not a PC2 point cache", path=path, field="header",
-                        expected="POINTCACHE2", found=repr(data[:12]))
-    _, n, _, _, t = struct.unpack("<iiffi", data[12:32])
-    return np.frombuffer(data, "<f4", count=t * n * 3, offset=32).reshape(t, n, 3).copy()
-
 
 def write_pc2(path: str | Path, frames: np.ndarray, start: float = 0.0,
               sample_rate: float = 1.0) -> str:
-    """Write a PC2 with fite_core's writer when present; returns which writer was used."""
-    try:
-        from fite_core.pointcache import write_pc2 as core_write
-    except ImportError:
-        write_pc2_fallback(path, frames, start, sample_rate)
-        return "fite_blender.bake"
+    """Write a PC2 point cache ``[T, N, 3]``; returns which writer was used."""
+    from fite_core.pointcache import write_pc2 as core_write
+
     core_write(path, frames, start=start, sample_rate=sample_rate)
     return "fite_core.pointcache"
 
 
 def write_ply_points(path: str | Path, points: np.ndarray, normals: np.ndarray | None) -> None:
-    """A binary PLY of points (+ normals); fite_core.pointcache.write_ply when present."""
-    try:
-        from fite_core.pointcache import write_ply
-    except ImportError:
-        write_ply = None
-    if write_ply is not None:
-        write_ply(path, points, normals=normals)
-        return
-    from fite_core.fileio import write_bytes_atomic
+    """A binary PLY of points ``[N,3]`` (+ normals)."""
+    from fite_core.plyio import write_ply
 
-    cols = [points] if normals is None else [points, normals]
-    data = np.ascontiguousarray(np.concatenate(cols, 1), dtype="<f4")
-    props = "".join(f"property float {c}\n" for c in
-                    ("x", "y", "z", "nx", "ny", "nz")[:data.shape[1]])
-    head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(data)}\n{props}"
-            "end_header\n").encode()
-    write_bytes_atomic(path, head + data.tobytes())
+    write_ply(path, points, normals=normals)
 
 
 @dataclasses.dataclass

@@ -31,7 +31,7 @@ from fite_core.body import BodyModel, load_body
 from fite_core.errors import FiteError
 from fite_core.fileio import save_config, save_npz_atomic, to_toml, write_text_atomic
 from fite_core.garments import Garment, GarmentConfig, make_garment
-from fite_core.lbs import canonical_pose, pose_body
+from fite_core.lbs import canonical_pose, joint_transforms, pose_body, skin_points
 from fite_core.motion import PoseSequence, load_motion, procedural_motion, warmup
 from fite_core.scans import ScanFrame, SubjectInfo, outer_surface_samples, write_frame
 
@@ -63,6 +63,9 @@ class SynthConfig:
         bending: bending stiffness.
         air_damping: air viscosity (Blender's default is 1).
         pin_stiffness: stiffness of the springs pulling pinned vertices to the skinned ones.
+        body_collision: whether the cloth collides with the body. A suit 1 cm off the body
+            cannot: where the thighs meet, collisions push the two layers between them
+            through a leg, which then leaves its trouser leg; its pin springs keep it on.
     """
 
     outfit: str = "dress"
@@ -86,6 +89,7 @@ class SynthConfig:
     bending: float = 4.0
     air_damping: float = 0.3
     pin_stiffness: float = 1.0
+    body_collision: bool = True
 
 
 def outfit_defaults(outfit: str) -> dict:
@@ -95,7 +99,7 @@ def outfit_defaults(outfit: str) -> dict:
     (CAPE-like: it follows the body, with small pose-dependent deviations).
     """
     if outfit == "tight":
-        return {"mass": 0.05, "pin_stiffness": 5.0}
+        return {"mass": 0.05, "pin_stiffness": 5.0, "body_collision": False}
     return {}
 
 
@@ -220,10 +224,24 @@ def reset_scene() -> None:
     bpy.ops.wm.read_factory_settings(use_empty=True)
 
 
-def _garment_object(garment: Garment, body_mesh: bpy.types.Object, arm: bpy.types.Object
-                    ) -> bpy.types.Object:
+def garment_rest_vertices(garment: Garment, body: BodyModel) -> np.ndarray:
+    """The garment unposed from FITE's canonical pose into the body's rest pose ``[V,3]``.
+
+    Blender's Armature modifier deforms from the armature's rest pose (the body's rest,
+    legs straight), while garments are made in the canonical pose (legs opened 15 degrees):
+    inverse LBS with the garment's own weights makes a canonical-pose frame reproduce the
+    garment exactly.
+    """
+    t, _ = joint_transforms(canonical_pose(), torch.as_tensor(body.joints), body.parents)
+    rest = skin_points(torch.as_tensor(garment.vertices), torch.as_tensor(garment.weights), t,
+                       inverse=True)[0]
+    return rest.numpy().astype(np.float32)
+
+
+def _garment_object(garment: Garment, body_mesh: bpy.types.Object, arm: bpy.types.Object,
+                    body: BodyModel) -> bpy.types.Object:
     mesh = bpy.data.meshes.new("Garment")
-    mesh.from_pydata(garment.vertices.tolist(), [], garment.polygons())
+    mesh.from_pydata(garment_rest_vertices(garment, body).tolist(), [], garment.polygons())
     mesh.update()
     obj = bpy.data.objects.new("Garment", mesh)
     bpy.context.scene.collection.objects.link(obj)
@@ -258,7 +276,7 @@ def _add_cloth(obj: bpy.types.Object, cfg: SynthConfig, frame_end: int) -> bpy.t
     s.vertex_group_mass = "pin"
     s.pin_stiffness = float(cfg.pin_stiffness)
     c = cloth.collision_settings
-    c.use_collision = True
+    c.use_collision = bool(cfg.body_collision)
     c.use_self_collision = False
     c.distance_min = float(cfg.collision_distance)
     c.collision_quality = int(cfg.collision_quality)
@@ -378,7 +396,7 @@ def generate_subject(out: str | Path, cfg: SynthConfig, progress: Callable | Non
     scene.render.fps_base = scene.render.fps / cfg.fps
     arm, body_mesh, keyframe = build_rig(body)
     _make_collider(body_mesh, cfg)
-    gobj = _garment_object(garment, body_mesh, arm)
+    gobj = _garment_object(garment, body_mesh, arm, body)
 
     out.mkdir(parents=True, exist_ok=True)
     for split in ("train", "test"):

@@ -25,6 +25,8 @@ MAX_DISTANCE_M = 0.3
 MAX_INSIDE_FRACTION = 0.02
 MIN_HEM_MOTION_M = 0.02
 SWINGING_OUTFITS = ("dress",)  # outfits whose hem must swing (hem_walk_ok)
+SNUG_OUTFITS = ("tight",)  # close-fitting outfits must stay on the body (snug_ok)
+MAX_SNUG_DISTANCE_M = 0.05
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -131,6 +133,8 @@ def subject_stats(root: str | Path) -> dict:
       0.02 while walking: ``hem_walk_ok``); ``garment_motion`` the same over all garment
       vertices.
     - ``max_distance_by_motion``: the largest distance per motion.
+    - ``snug_ok`` (close-fitting outfits only): the largest distance is under 0.05 m, i.e. the
+      suit stays on the body.
     """
     import igl
     import torch
@@ -201,6 +205,8 @@ def subject_stats(root: str | Path) -> dict:
     }
     checks = {"max_distance_ok": max_d < MAX_DISTANCE_M,
               "inside_ok": inside_frac < MAX_INSIDE_FRACTION}
+    if subj.info.outfit in SNUG_OUTFITS:
+        checks["snug_ok"] = max_d < MAX_SNUG_DISTANCE_M
     if "walk" in hem_motion and subj.info.outfit in SWINGING_OUTFITS:
         checks["hem_walk_ok"] = hem_motion["walk"] > MIN_HEM_MOTION_M
     out.update(checks)

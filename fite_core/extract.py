@@ -328,17 +328,20 @@ class ExtractConfig:
     seed: int = 0
 
 
+COND_MODES: tuple[str, ...] = ("mean", "canonical", "zero")
+
+
 def extraction_condition(mode: str, train_poses: np.ndarray | None) -> torch.Tensor:
     """The pose condition ``[69]`` used at extraction: the mean of the training frames'
-    conditions (``mean``) or the canonical pose's own (``canonical``)."""
-    if mode == "canonical" or train_poses is None or len(train_poses) == 0:
-        if mode not in ("canonical", "mean"):
-            raise FiteError("unknown condition mode", field="cond_mode",
-                            expected="mean or canonical", found=repr(mode))
-        return pose_condition(canonical_pose())
-    if mode != "mean":
+    conditions (``mean``), the canonical pose's own (``canonical``: T-pose, legs opened) or all
+    zeros (``zero``: the rest pose). ``mean`` falls back to ``canonical`` without poses."""
+    if mode not in COND_MODES:
         raise FiteError("unknown condition mode", field="cond_mode",
-                        expected="mean or canonical", found=repr(mode))
+                        expected=" or ".join(COND_MODES), found=repr(mode))
+    if mode == "zero":
+        return torch.zeros(69)
+    if mode == "canonical" or train_poses is None or len(train_poses) == 0:
+        return pose_condition(canonical_pose())
     return pose_condition(np.asarray(train_poses, np.float32)).mean(0)
 
 

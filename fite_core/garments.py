@@ -9,7 +9,7 @@ Four outfits for the synthetic benchmark (``fite_blender.synth`` simulates them)
 - ``shirt``: a loose short-sleeved shirt (4 cm off the body) over shorts (2 cm off), pinned
   at the shoulders and the shorts' waistband.
 - ``tight``: a close-fitting suit (1 cm off the body) from the neck to wrists and ankles,
-  every vertex pinned to the skinned body (weight 0.6: it follows the body, CAPE-like),
+  every vertex pinned to the skinned body (weight 0.8: it follows the body, CAPE-like),
   firmly (1.0) at the waist and shoulders.
 
 Dress and skirt are star-shaped rings: at each height the convex hull of the body's
@@ -446,7 +446,7 @@ def _offset_garment(body: BodyModel, cfg: GarmentConfig) -> tuple[np.ndarray, np
         firm = ((np.abs(v[:, 1] - y_w) < 0.04)
                 | ((v[:, 1] >= y_sh - 0.03)
                    & (np.abs(v[:, 0] - j[0, 0]) < np.abs(j[_J["L_shoulder"], 0] - j[0, 0]))))
-        pin = np.where(firm, 1.0, 0.6).astype(np.float32)
+        pin = np.where(firm, 1.0, 0.8).astype(np.float32)
         pieces.append((v, fc, pin))
     else:
         raise FiteError("unknown outfit", field="outfit", expected=f"one of {OUTFITS}",

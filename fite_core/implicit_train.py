@@ -104,6 +104,7 @@ class TemplateTrainConfig:
     pool_draws: int = 2
     max_train_frames: int = 0
     train_motions: tuple = ()
+    field: str = "diffused"
     soft_blend: float = 5.0
     init_bones: tuple = TRAIN_INIT_BONES
     max_search_steps: int = 50
@@ -195,23 +196,76 @@ def load_run_config(run_dir: str | Path) -> TemplateTrainConfig:
 # ----------------------------------------------------------------------------- field
 
 
-def load_or_build_field(body: BodyModel, run_dir: Path, field_path: str | Path | None,
-                        progress: bool = True) -> tuple[Any, Path]:
-    """The skinning field of a run: ``field_path`` if given, else ``RUN/field.npz`` (built with
-    ``fite_core.skinning.build_diffused_field`` the first time). Refuses another body's field."""
+FIELD_CHOICES: tuple[str, ...] = ("diffused", "nearest", "learned")
+"""Named skinning fields of a run (``TemplateTrainConfig.field``); any other value is the path
+of a field ``.npz``: ``diffused`` = ``RUN/field.npz`` (built the first time), ``nearest`` =
+FITE-NS (``fite_core.skinning.NearestPointField``), ``learned`` = FITE-LS (trained jointly by
+``fite_core.learned_skinning.train_template_ls``, saved in the run)."""
+
+
+def run_field_spec(run_dir: str | Path, field_path: str | Path | None = None) -> str:
+    """The field a run uses: ``field_path`` if given, else the run's saved ``field``, else
+    ``diffused``."""
+    if field_path is not None:
+        return str(field_path)
+    cfg_path = Path(run_dir) / CONFIG_FILE
+    if cfg_path.exists():
+        return str(read_toml(cfg_path).get("field", "diffused"))
+    return "diffused"
+
+
+def resolve_field(body: BodyModel, run_dir: str | Path, spec: str, progress: bool = True
+                  ) -> tuple[Any, Path | None]:
+    """The skinning field named by ``spec`` (see :data:`FIELD_CHOICES`) for ``run_dir``.
+
+    Returns ``(field, path or None)``; refuses another body's field.
+    """
     from fite_core import skinning
 
-    path = Path(field_path) if field_path is not None else run_dir / FIELD_FILE
-    if path.exists():
-        field = skinning.SkinningField.load(path, body=body)
-    elif field_path is not None:
-        raise FiteError("skinning field not found", path=path)
+    run = Path(run_dir)
+    if spec == "nearest":
+        return skinning.NearestPointField(body), None
+    if spec == "learned":
+        from fite_core.learned_skinning import SKINNING_FIELD_FILE, load_learned_field
+
+        path = run / SKINNING_FIELD_FILE
+        if not path.exists():
+            raise FiteError("the learned skinning field of the run is missing (train first)",
+                            path=path)
+        field = load_learned_field(run, body=body)
+        check_field_body(field, body, path)
+        return field, path
+    if spec == "diffused":
+        path = run / FIELD_FILE
+        if path.exists():
+            field = skinning.SkinningField.load(path, body=body)
+        else:
+            field = skinning.build_diffused_field(body, skinning.DiffusedFieldConfig(),
+                                                  progress=progress)
+            field.save(path)
     else:
-        field = skinning.build_diffused_field(body, skinning.DiffusedFieldConfig(),
-                                              progress=progress)
-        field.save(path)
+        path = Path(spec)
+        if not path.exists():
+            raise FiteError("skinning field not found", path=path,
+                            expected=f"one of {list(FIELD_CHOICES)} or a field .npz",
+                            found=spec)
+        field = skinning.SkinningField.load(path, body=body)
     check_field_body(field, body, path)
     return field, path
+
+
+def load_or_build_field(body: BodyModel, run_dir: Path, field_path: str | Path | None,
+                        progress: bool = True) -> tuple[Any, Path | None]:
+    """The skinning field of a run: ``field_path`` (a name of :data:`FIELD_CHOICES` or a
+    path) if given, else the one the run was trained with (``RUN/config.toml``'s ``field``;
+    ``diffused`` = ``RUN/field.npz``, built the first time). Refuses another body's field."""
+    return resolve_field(body, run_dir, run_field_spec(run_dir, field_path), progress)
+
+
+def _field_spec_text(spec: str | Path) -> str:
+    """A field spec as stored in the config: names as they are, paths made absolute."""
+    text = str(spec)
+    return text if text in FIELD_CHOICES else str(Path(text).resolve())
 
 
 def check_field_body(field: Any, body: BodyModel, where: str | Path) -> None:
@@ -379,7 +433,9 @@ def _same_run(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
     """Config keys that differ between two runs (``steps`` and bookkeeping may change)."""
     free = {"steps", "checkpoint_every", "log_every", "threads", "eval_every", "coarse_res",
             "low_res", "high_res", "n_points", "cond_mode"}
-    return sorted(k for k in set(a) | set(b) if k not in free and a.get(k) != b.get(k))
+    defaults = _config_dict(TemplateTrainConfig())
+    return sorted(k for k in set(a) | set(b)
+                  if k not in free and a.get(k, defaults.get(k)) != b.get(k, defaults.get(k)))
 
 
 def build_network(cfg: TemplateTrainConfig, body: BodyModel) -> OccupancyNetwork:
@@ -543,8 +599,16 @@ def train_template(
     if not paths:
         raise FiteError("the subject has no training frames", path=subject.root / "train",
                         expected="one or more *.npz frames", found="none")
+    if field_path is not None:
+        cfg = dataclasses.replace(cfg, field=_field_spec_text(field_path))
+    elif field is not None and getattr(field, "kind", "") == "nearest":
+        cfg = dataclasses.replace(cfg, field="nearest")
+    if cfg.field == "learned":
+        raise FiteError("a learned skinning field trains with "
+                        "fite_core.learned_skinning.train_template_ls", field="field",
+                        expected="diffused, nearest or a path", found="learned")
     if field is None:
-        field, _ = load_or_build_field(body, run, field_path, progress)
+        field, _ = resolve_field(body, run, cfg.field, progress)
     check_field_body(field, body, subject.root / "subject.toml")
     ckpt_path = run / CHECKPOINT_FILE
     ckpt = load_checkpoint(ckpt_path) if ckpt_path.exists() else None
@@ -649,3 +713,120 @@ def load_trained_network(run_dir: str | Path) -> tuple[OccupancyNetwork, Templat
                         field="model", found=str(exc)[:200]) from exc
     net.eval()
     return net, cfg, ckpt
+
+
+# ----------------------------------------------------------------------------- benchmark
+
+
+def _matmul_gflops(n: int = 1024, reps: int = 5) -> float:
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    t = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return 2.0 * n ** 3 * reps / (time.perf_counter() - t) / 1e9
+
+
+def bench_template(field_path: str | Path | None = None, steps: int = 6, threads: int = 1,
+                   body: BodyModel | None = None, frames: int = 4, points: int = 3000,
+                   fps_sizes: tuple[int, ...] = (5000, 50000)) -> list[dict[str, Any]]:
+    """Stage-one speed cases, one dict per case (``fite template bench``, ``fite bench``).
+
+    Cases: ``reference`` (dense matmul GFLOP/s, same run), ``broyden_train_bones`` /
+    ``broyden_all_bones`` (correspondence search throughput), ``train_iterations`` (the ``cpu``
+    profile's iterations/s with cached correspondences vs a search every iteration, beside the
+    plain-MLP network of the same width without the feature grid), ``fps`` (blocked vs exact
+    farthest-point sampling and their uniformity). ``field_path``: a diffused field .npz;
+    default a smooth analytic stand-in (``JointGaussianField``), so nothing is built.
+    Samples are ``frames`` random poses of ``body`` (default the open body), ``points`` each.
+    """
+    from fite_core.body import load_body
+    from fite_core.extract import blocked_fps, farthest_point_sampling
+    from fite_core.implicit import JointGaussianField
+    from fite_core.metrics import uniformity_cv
+    from fite_core.scans import winding_numbers
+    from fite_core.template import sample_mesh_surface
+
+    if threads:
+        torch.set_num_threads(threads)
+    body = body or load_body("open")
+    if field_path:
+        from fite_core.skinning import SkinningField
+
+        field: Any = SkinningField.load(field_path, body=body)
+        fname = "diffused"
+    else:
+        field, fname = JointGaussianField(body, 0.12), "joint-gaussian stand-in"
+    rows: list[dict[str, Any]] = [{"case": "reference", "matmul_gflops":
+                                   round(_matmul_gflops(), 1),
+                                   "threads": torch.get_num_threads(), "field": fname}]
+    cfg = profile_config("cpu")
+    rng = np.random.default_rng(0)
+    pools = []
+    for f in range(frames):
+        pose = np.zeros(72, np.float32)
+        pose[3:] = rng.normal(0, 0.15, 69)
+        posed = pose_body(body, pose[None]).vertices[0].numpy()
+        pts, _, _ = sample_mesh_surface(posed, body.faces, points, seed=f)
+        pts = pts + rng.normal(0, cfg.sigma, pts.shape).astype(np.float32)
+        occ = (winding_numbers(posed, body.faces, pts) > 0.5).astype(np.float32)
+        tfs = canonical_to_posed_transforms(body, pose)[0]
+        pools.append(FramePool(f"b{f}", torch.as_tensor(pts), torch.as_tensor(occ),
+                               pose_condition(pose), tfs, torch.zeros(3)))
+    for name, bones in (("train_bones", TRAIN_INIT_BONES), ("all_bones", ALL_BONES)):
+        p = pools[0]
+        t = time.perf_counter()
+        c = search_correspondences(field, p.points, p.tfs, p.transl, bones, cfg.search())
+        dt = time.perf_counter() - t
+        rows.append({"case": f"broyden_{name}", "points": int(len(p.points)),
+                     "candidates": len(bones), "seconds": round(dt, 3),
+                     "points_per_s": round(len(p.points) / dt, 1),
+                     "solves_per_s": round(len(p.points) * len(bones) / dt, 1),
+                     "valid_fraction": round(float(c.valid.any(1).float().mean()), 4),
+                     "roots_per_point": round(float(c.valid.sum(1).float().mean()), 3),
+                     "steps": c.steps})
+    cached = []
+    for p in pools:
+        c = search_correspondences(field, p.points, p.tfs, p.transl, TRAIN_INIT_BONES,
+                                   cfg.search())
+        cached.append(dataclasses.replace(p, xc=c.xc, valid=c.valid))
+    dev = torch.device("cpu")
+
+    def rate(run_cfg: TemplateTrainConfig, pl: list[FramePool], n: int) -> float:
+        net = build_network(run_cfg, body)
+        opt = torch.optim.Adam(net.param_groups(run_cfg.lr), lr=run_cfg.lr)
+        train_step(net, opt, pl, run_cfg, 0, field, TRAIN_INIT_BONES, dev)
+        t = time.perf_counter()
+        for s in range(1, n + 1):
+            train_step(net, opt, pl, run_cfg, s, field, TRAIN_INIT_BONES, dev)
+        return n / (time.perf_counter() - t)
+
+    mlp_cfg = dataclasses.replace(cfg, grid_res=0, width=128, depth=6, skip_layer=3)
+    rates = {"cached": rate(cfg, cached, steps),
+             "per_iteration": rate(cfg, pools, max(1, steps // 2)),
+             "mlp_cached": rate(mlp_cfg, cached, steps)}
+    rows.append({"case": "train_iterations", "profile": "cpu", "batch_frames": cfg.batch_frames,
+                 "points_per_frame": cfg.points_per_frame, "width": cfg.width,
+                 "depth": cfg.depth, "grid_res": cfg.grid_res,
+                 "its_per_s_cached": round(rates["cached"], 3),
+                 "its_per_s_per_iteration_search": round(rates["per_iteration"], 3),
+                 "speedup": round(rates["cached"] / rates["per_iteration"], 2),
+                 "ref_its_per_s_mlp_128x6_cached": round(rates["mlp_cached"], 3)})
+    canon_np = body_in_canonical_pose(body)
+    for n in fps_sizes:
+        cand, _, _ = sample_mesh_surface(canon_np, body.faces, 4 * n, seed=1)
+        ct = torch.as_tensor(cand)
+        t = time.perf_counter()
+        sel = blocked_fps(ct, n, blocks=max(1, min(256, n // 200)))
+        tb = time.perf_counter() - t
+        rec: dict[str, Any] = {"case": "fps", "n": n, "candidates": 4 * n,
+                               "blocked_s": round(tb, 3),
+                               "blocked_cv": round(uniformity_cv(cand[sel.numpy()]), 4),
+                               "random_cv": round(uniformity_cv(cand[:n]), 4)}
+        if n <= 10000:
+            t = time.perf_counter()
+            sel = farthest_point_sampling(ct, n)
+            rec["exact_s"] = round(time.perf_counter() - t, 3)
+            rec["exact_cv"] = round(uniformity_cv(cand[sel.numpy()]), 4)
+        rows.append(rec)
+    return rows

@@ -1,4 +1,4 @@
-"""Point caches and PLY files for animated avatars.
+"""Point caches for animated avatars (PLY files: :mod:`fite_core.plyio`).
 
 PC2 (the point-cache format Blender's Mesh Cache modifier reads), little-endian::
 
@@ -78,76 +78,3 @@ def read_pc2(path: str | Path) -> np.ndarray:
                         expected=f"{want} bytes", found=f"{size} bytes")
     data = np.fromfile(path, dtype="<f4", offset=PC2_HEADER.size)
     return data.reshape(t, n, 3).astype(np.float32)
-
-
-def write_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | None = None,
-              faces: np.ndarray | None = None) -> None:
-    """Binary little-endian PLY: vertices ``[N,3]`` (+ normals ``[N,3]``), optional triangles
-    ``[F,3]``; written atomically."""
-    pts = _frames(points, "points")[0]
-    cols = [pts]
-    props = ["x", "y", "z"]
-    if normals is not None:
-        nrm = _frames(normals, "normals")[0]
-        if nrm.shape != pts.shape:
-            raise FiteError("wrong shape", field="normals", expected=str(list(pts.shape)),
-                            found=str(list(nrm.shape)))
-        cols.append(nrm)
-        props += ["nx", "ny", "nz"]
-    vert = np.ascontiguousarray(np.concatenate(cols, 1), dtype="<f4")
-    head = ["ply", "format binary_little_endian 1.0", f"element vertex {len(pts)}"]
-    head += [f"property float {p}" for p in props]
-    body = vert.tobytes()
-    if faces is not None:
-        f = np.asarray(faces)
-        if f.ndim != 2 or f.shape[1] != 3:
-            raise FiteError("wrong shape", field="faces", expected="[F,3]",
-                            found=str(list(f.shape)))
-        if f.size and (f.min() < 0 or f.max() >= len(pts)):
-            raise FiteError("face index out of range", field="faces",
-                            expected=f"0..{len(pts) - 1}", found=f"{f.min()}..{f.max()}")
-        head += [f"element face {len(f)}", "property list uchar int vertex_indices"]
-        rec = np.zeros(len(f), dtype=[("n", "u1"), ("v", "<i4", (3,))])
-        rec["n"] = 3
-        rec["v"] = f
-        body += rec.tobytes()
-    head.append("end_header")
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(("\n".join(head) + "\n").encode("ascii") + body)
-
-
-def read_ply(path: str | Path) -> dict[str, np.ndarray]:
-    """Read a PLY written by :func:`write_ply` (binary little-endian float vertices, uchar/int
-    triangle lists): ``{"points", "normals"?, "faces"?}``."""
-    path = Path(path)
-    if not path.exists():
-        raise FiteError("file not found", path=path)
-    raw = path.read_bytes()
-    end = raw.find(b"end_header\n")
-    if not raw.startswith(b"ply") or end < 0:
-        raise FiteError("not a PLY file", path=path, expected="a 'ply' header")
-    lines = raw[:end].decode("ascii", "replace").splitlines()
-    if "format binary_little_endian 1.0" not in lines:
-        raise FiteError("unsupported PLY encoding", path=path, field="format",
-                        expected="binary_little_endian", found=str(lines[1:2]))
-    nv = nf = 0
-    props: list[str] = []
-    for ln in lines:
-        w = ln.split()
-        if w[:2] == ["element", "vertex"]:
-            nv = int(w[2])
-        elif w[:2] == ["element", "face"]:
-            nf = int(w[2])
-        elif w[:2] == ["property", "float"]:
-            props.append(w[2])
-    off = end + len(b"end_header\n")
-    vert = np.frombuffer(raw, dtype="<f4", count=nv * len(props), offset=off)
-    vert = vert.reshape(nv, len(props))
-    out = {"points": vert[:, :3].copy()}
-    if "nx" in props:
-        out["normals"] = vert[:, 3:6].copy()
-    if nf:
-        rec = np.frombuffer(raw, dtype=[("n", "u1"), ("v", "<i4", (3,))], count=nf,
-                            offset=off + vert.nbytes)
-        out["faces"] = rec["v"].astype(np.int64)
-    return out

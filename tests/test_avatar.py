@@ -18,7 +18,8 @@ from fite_core.avatar_train import fit_scan, train_avatar
 from fite_core.cli import main
 from fite_core.errors import FiteError
 from fite_core.lbs import pose_body, relative_transforms, skin_points
-from fite_core.pointcache import read_pc2, read_ply, write_pc2, write_ply
+from fite_core.plyio import read_ply, write_ply
+from fite_core.pointcache import read_pc2, write_pc2
 from fite_core.posmap import PosmapConfig
 from fite_core.scans import ScanFrame, SubjectInfo, write_frame, write_subject_info
 from fite_core.template import face_normals, sample_mesh_surface, template_from_body
@@ -207,10 +208,10 @@ def test_pc2_and_ply_round_trip(tmp_path):
     with pytest.raises(FiteError, match="non-finite"):
         write_pc2(tmp_path / "n.pc2", np.full((1, 2, 3), np.nan))
     faces = np.array([[0, 1, 2], [2, 3, 4]])
-    write_ply(tmp_path / "m.ply", frames[0], frames[1], faces)
+    write_ply(tmp_path / "m.ply", frames[0], faces=faces, normals=frames[1])
     back = read_ply(tmp_path / "m.ply")
-    assert np.array_equal(back["points"], frames[0]) and np.array_equal(back["normals"], frames[1])
-    assert np.array_equal(back["faces"], faces)
+    assert np.array_equal(back.vertices, frames[0]) and np.array_equal(back.normals, frames[1])
+    assert np.array_equal(back.faces, faces)
 
 
 def test_cli_animate_eval_bench(setup, tmp_path, capsys):

@@ -39,7 +39,7 @@ def test_tiny_simulation_writes_valid_frames(tmp_path):
     assert st["frames"] == 6 and st["max_garment_body_distance"] < 0.3
     assert set(st["max_distance_by_motion"]) == {"walk", "squat"}
     assert max(st["max_distance_by_motion"].values()) == st["max_garment_body_distance"]
-    assert "hem_walk_ok" not in st  # only the dress must swing
+    assert "hem_walk_ok" not in st and "snug_ok" not in st  # dress / tight only
     timing_frames = read_toml(tmp_path / "subj" / "synth_timing.toml")["warmup_frames"]
     assert timing_frames == 2 * (2 + 2 + 2)  # settle + blend + lead per motion
     assert st["garment_samples"] > 0 and st["inside_fraction"] < 0.02
@@ -53,3 +53,36 @@ def test_outfit_defaults():
     tight = synth_config("tight", frames=5)
     assert tight.outfit == "tight" and tight.frames == 5
     assert tight.pin_stiffness > SynthConfig().pin_stiffness and tight.mass < SynthConfig().mass
+    assert not tight.body_collision and SynthConfig().body_collision
+
+
+def test_garment_follows_the_rig_from_the_canonical_pose():
+    """The Blender garment (Armature modifier only) matches the garment skinned by fite_core:
+    it is unposed from the canonical pose into the rig's rest pose (legs included)."""
+    import bpy
+    import torch
+
+    from fite_blender import synth
+    from fite_core.garments import GarmentConfig, make_garment, stand_in_body
+    from fite_core.lbs import canonical_pose, relative_transforms, skin_points
+
+    body = stand_in_body(0.04)
+    g = make_garment(body, GarmentConfig(outfit="tight", resolution=0.06))
+    synth.reset_scene()
+    arm, body_mesh, keyframe = synth.build_rig(body)
+    obj = synth._garment_object(g, body_mesh, arm, body)
+    pose = np.tile(canonical_pose().numpy().reshape(1, 72), (2, 1))
+    pose[1, 3:6] = [-0.6, 0.0, 0.0]  # L_hip flexed, the canonical spread gone
+    pose[1, 12] = 0.8  # L_knee
+    transl = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.2]], np.float32)
+    keyframe(pose, transl)
+    for f, (p, t) in enumerate(zip(pose, transl, strict=True)):
+        bpy.context.scene.frame_set(f + 1)
+        got = synth._evaluated_vertices(obj)
+        rel = relative_transforms(torch.as_tensor(p)[None], canonical_pose(),
+                                  torch.as_tensor(body.joints), body.parents)
+        want = skin_points(torch.as_tensor(g.vertices), torch.as_tensor(g.weights), rel,
+                           torch.as_tensor(t)[None])[0].numpy()
+        err = np.linalg.norm(got - want, axis=1)
+        # weights under 1e-3 are not written as vertex groups: millimetres at most
+        assert err.max() < 0.01 and err.mean() < 1e-3

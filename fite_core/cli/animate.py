@@ -41,7 +41,8 @@ def animate(run: Path, motion: str, out: Path, formats: tuple[str, ...], mesh: b
     from fite_core.avatar import Avatar
     from fite_core.fileio import save_npz_atomic
     from fite_core.motion import load_motion
-    from fite_core.pointcache import write_pc2, write_ply
+    from fite_core.plyio import write_ply
+    from fite_core.pointcache import write_pc2
 
     bad = sorted(set(formats) - set(FORMATS))
     if bad or not formats:
@@ -69,7 +70,7 @@ def animate(run: Path, motion: str, out: Path, formats: tuple[str, ...], mesh: b
     if "ply" in formats:
         for t in range(len(pts)):
             path = out / f"points_{t:05d}.ply"
-            write_ply(path, pts[t], nrm[t])
+            write_ply(path, pts[t], normals=nrm[t])
             written.append(str(path))
             if mverts is not None:
                 path = out / f"mesh_{t:05d}.ply"
@@ -84,7 +85,7 @@ def animate(run: Path, motion: str, out: Path, formats: tuple[str, ...], mesh: b
         written.append(str(out / "animation.npz"))
     if "pc2" in formats:
         write_pc2(out / "points.pc2", pts, start=0.0, sample_rate=1.0)
-        write_ply(out / "rest_points.ply", pts[0], nrm[0])
+        write_ply(out / "rest_points.ply", pts[0], normals=nrm[0])
         written += [str(out / "points.pc2"), str(out / "rest_points.ply")]
         if mverts is not None:
             write_pc2(out / "mesh.pc2", mverts, start=0.0, sample_rate=1.0)

@@ -5,8 +5,9 @@ measured in the same run (DESIGN.md section 10):
 
 - ``skinning``: ``fite_core.skinning.bench_skinning`` (diffused-field solve, size, accuracy,
   query rate beside plain ``F.grid_sample`` on the same grid and points);
-- ``template``: ``fite template bench`` (Broyden correspondence throughput, stage-one
-  iterations with cached vs per-iteration search, farthest-point sampling);
+- ``template``: ``fite_core.implicit_train.bench_template`` (Broyden correspondence
+  throughput, stage-one iterations with cached vs per-iteration search beside the plain MLP,
+  farthest-point sampling);
 - ``avatar``: ``fite_core.avatar.bench_avatar`` (posmap gather vs rasterising, U-Nets and
   decoder per frame, decoder FLOP/s against the dense matmul rate);
 - ``animate``: end-to-end ``Avatar.pose`` per frame on a procedural motion, beside posing the
@@ -16,9 +17,6 @@ measured in the same run (DESIGN.md section 10):
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
-import json
 import os
 import time
 from typing import Any
@@ -74,19 +72,6 @@ def _emit(args: argparse.Namespace, rec: dict[str, Any]) -> None:
         head = rec.get("bench", "")
         body = ", ".join(f"{k}={v}" for k, v in rec.items() if k != "bench")
         print(f"[{head}] {body}", flush=True)
-
-
-def bench_template_cli(steps: int, threads: int) -> list[dict[str, Any]]:
-    """Run ``fite template bench --json`` in-process and collect its JSON lines."""
-    from fite_core.cli import build_parser
-
-    argv = ["template", "bench", "--json", "--steps", str(steps),
-            "--threads", str(threads or max(1, torch.get_num_threads()))]
-    args = build_parser().parse_args(argv)
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        args.func(args)
-    return [json.loads(line) for line in buf.getvalue().splitlines() if line.startswith("{")]
 
 
 def bench_animate(points: int = 10000, frames: int = 8, profile: str = "cpu"
@@ -164,11 +149,10 @@ def _bench(args: argparse.Namespace) -> int:
             for row in bench_skinning(res, n_query=args.skinning_queries):
                 _emit(args, {"bench": "skinning", **row})
     if "template" in only:
-        try:
-            rows = bench_template_cli(args.template_steps, args.threads)
-        except SystemExit:
-            missing.append("template: fite template bench")
-            rows = []
+        from fite_core.implicit_train import bench_template
+
+        rows = bench_template(steps=args.template_steps,
+                              threads=args.threads or max(1, torch.get_num_threads()))
         for row in rows:
             _emit(args, {"bench": "template", **row})
     if "avatar" in only:

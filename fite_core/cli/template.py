@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from fite_core.cli.common import print_json
@@ -24,7 +22,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--subject", required=True, help="subject folder (subject.toml, train/)")
     t.add_argument("--profile", default="cpu", choices=("cpu", "paper", "tiny"))
     t.add_argument("--out", required=True, help="run folder (resumed when it holds one)")
-    t.add_argument("--field", default=None, help="skinning field .npz (default: build one)")
+    t.add_argument("--field", default=None, metavar="diffused|nearest|learned|PATH",
+                   help="skinning field: 'diffused' (RUN/field.npz, built the first time; the "
+                   "default), 'nearest' (FITE-NS), 'learned' (FITE-LS, trained jointly) or "
+                   "the path of a field .npz")
+    t.add_argument("--motions", default=None,
+                   help="comma list of training motions to keep (frame-name prefixes)")
     t.add_argument("--steps", type=int, default=None, help="override the profile's iterations")
     t.add_argument("--max-frames", type=int, default=None, help="use at most N train frames")
     t.add_argument("--per-iteration-search", action="store_true",
@@ -38,7 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("run", help="run folder")
     e.add_argument("--out", required=True, help="template .npz to write")
     e.add_argument("--points", type=int, default=None, help="template points (default 50000)")
-    e.add_argument("--cond", choices=("mean", "canonical"), default=None,
+    e.add_argument("--cond", choices=("mean", "canonical", "zero"), default=None,
                    help="pose condition at extraction (default: the run's, 'mean')")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=_extract)
@@ -77,6 +80,7 @@ def _out(args: argparse.Namespace, rec: dict[str, Any]) -> None:
 def _train(args: argparse.Namespace) -> int:
     from fite_core.implicit_train import (
         CONFIG_FILE,
+        FIELD_CHOICES,
         load_run_config,
         profile_config,
         train_template,
@@ -92,6 +96,11 @@ def _train(args: argparse.Namespace) -> int:
         over["cache_correspondences"] = False
     if args.threads is not None:
         over["threads"] = args.threads
+    if args.motions is not None:
+        over["train_motions"] = tuple(m.strip() for m in args.motions.split(",") if m.strip())
+    if args.field is not None:
+        over["field"] = args.field if args.field in FIELD_CHOICES \
+            else str(Path(args.field).resolve())
     if (run / CONFIG_FILE).exists():
         cfg = load_run_config(run)
         if cfg.profile != args.profile:
@@ -101,10 +110,20 @@ def _train(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, **over)
     else:
         cfg = profile_config(args.profile, **over)
-    res = train_template(args.subject, run, cfg, field_path=args.field, progress=not args.quiet)
-    _out(args, {"run": str(res.run_dir), "step": res.step, "loss": res.loss, "iou": res.iou,
-                "prep_s": round(res.prep_s, 2), "train_s": round(res.train_s, 2),
-                **{k: v for k, v in res.stats.items()}})
+    if cfg.field == "learned":
+        from fite_core.learned_skinning import ls_profile_config, train_template_ls
+
+        ls = train_template_ls(args.subject, run, cfg, ls_profile_config(
+            cfg.profile if cfg.profile in ("cpu", "paper", "tiny") else "cpu"),
+            progress=not args.quiet)
+        _out(args, {"run": str(ls["run_dir"]), "field": "learned", "step": ls["step"],
+                    "loss": ls["loss"], "prep_s": round(ls["prep_s"], 2),
+                    "train_s": round(ls["train_s"], 2)})
+        return 0
+    res = train_template(args.subject, run, cfg, progress=not args.quiet)
+    _out(args, {"run": str(res.run_dir), "field": cfg.field, "step": res.step, "loss": res.loss,
+                "iou": res.iou, "prep_s": round(res.prep_s, 2),
+                "train_s": round(res.train_s, 2), **{k: v for k, v in res.stats.items()}})
     return 0
 
 
@@ -161,105 +180,9 @@ def _eval(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------------------- benchmark
 
 
-def _matmul_gflops(n: int = 1024, reps: int = 5) -> float:
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    t = time.perf_counter()
-    for _ in range(reps):
-        a @ b
-    return 2.0 * n ** 3 * reps / (time.perf_counter() - t) / 1e9
-
-
 def _bench(args: argparse.Namespace) -> int:
-    from fite_core.body import load_body
-    from fite_core.extract import blocked_fps, farthest_point_sampling
-    from fite_core.implicit import (
-        ALL_BONES,
-        TRAIN_INIT_BONES,
-        JointGaussianField,
-        canonical_to_posed_transforms,
-        pose_condition,
-        search_correspondences,
-    )
-    from fite_core.implicit_train import FramePool, build_network, profile_config, train_step
-    from fite_core.lbs import pose_body
-    from fite_core.metrics import uniformity_cv
-    from fite_core.scans import winding_numbers
-    from fite_core.template import body_in_canonical_pose, sample_mesh_surface
+    from fite_core.implicit_train import bench_template
 
-    torch.set_num_threads(args.threads)
-    body = load_body("open")
-    if args.field:
-        from fite_core.skinning import SkinningField
-
-        field: Any = SkinningField.load(args.field, body=body)
-        fname = "diffused"
-    else:
-        field, fname = JointGaussianField(body, 0.12), "joint-gaussian stand-in"
-    gflops = _matmul_gflops()
-    print_json({"case": "reference", "matmul_gflops": round(gflops, 1),
-                "threads": args.threads, "field": fname})
-    cfg = profile_config("cpu")
-    rng = np.random.default_rng(0)
-    pools = []
-    for f in range(4):
-        pose = np.zeros(72, np.float32)
-        pose[3:] = rng.normal(0, 0.15, 69)
-        posed = pose_body(body, pose[None]).vertices[0].numpy()
-        pts, _, _ = sample_mesh_surface(posed, body.faces, 3000, seed=f)
-        pts = pts + rng.normal(0, cfg.sigma, pts.shape).astype(np.float32)
-        occ = (winding_numbers(posed, body.faces, pts) > 0.5).astype(np.float32)
-        tfs = canonical_to_posed_transforms(body, pose)[0]
-        pools.append(FramePool(f"b{f}", torch.as_tensor(pts), torch.as_tensor(occ),
-                               pose_condition(pose), tfs, torch.zeros(3)))
-    # correspondence search throughput
-    for name, bones in (("train_bones", TRAIN_INIT_BONES), ("all_bones", ALL_BONES)):
-        p = pools[0]
-        t = time.perf_counter()
-        c = search_correspondences(field, p.points, p.tfs, p.transl, bones, cfg.search())
-        dt = time.perf_counter() - t
-        print_json({"case": f"broyden_{name}", "points": int(len(p.points)),
-                    "candidates": len(bones), "seconds": round(dt, 3),
-                    "points_per_s": round(len(p.points) / dt, 1),
-                    "solves_per_s": round(len(p.points) * len(bones) / dt, 1),
-                    "valid_fraction": round(float(c.valid.any(1).float().mean()), 4),
-                    "roots_per_point": round(float(c.valid.sum(1).float().mean()), 3),
-                    "steps": c.steps})
-    # training iterations/s: cached correspondences vs a search every iteration
-    cached = []
-    for p in pools:
-        c = search_correspondences(field, p.points, p.tfs, p.transl, TRAIN_INIT_BONES,
-                                   cfg.search())
-        cached.append(dataclasses.replace(p, xc=c.xc, valid=c.valid))
-    rates = {}
-    for mode, pl in (("cached", cached), ("per_iteration", pools)):
-        net = build_network(cfg, body)
-        opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-        train_step(net, opt, pl, cfg, 0, field, TRAIN_INIT_BONES, torch.device("cpu"))
-        t = time.perf_counter()
-        for s in range(1, args.steps + 1):
-            train_step(net, opt, pl, cfg, s, field, TRAIN_INIT_BONES, torch.device("cpu"))
-        rates[mode] = args.steps / (time.perf_counter() - t)
-    print_json({"case": "train_iterations", "profile": "cpu", "batch_frames": cfg.batch_frames,
-                "points_per_frame": cfg.points_per_frame, "width": cfg.width,
-                "depth": cfg.depth, "its_per_s_cached": round(rates["cached"], 3),
-                "its_per_s_per_iteration_search": round(rates["per_iteration"], 3),
-                "speedup": round(rates["cached"] / rates["per_iteration"], 2)})
-    # farthest-point sampling
-    canon = body_in_canonical_pose(body)
-    for n, exact in ((5000, True), (50000, False)):
-        cand, _, _ = sample_mesh_surface(canon, body.faces, 4 * n, seed=1)
-        ct = torch.as_tensor(cand)
-        t = time.perf_counter()
-        sel = blocked_fps(ct, n, blocks=max(1, min(256, n // 200)))
-        tb = time.perf_counter() - t
-        rec = {"case": "fps", "n": n, "candidates": 4 * n, "blocked_s": round(tb, 3),
-               "blocked_cv": round(uniformity_cv(cand[sel.numpy()]), 4),
-               "random_cv": round(uniformity_cv(cand[:n]), 4)}
-        if exact:
-            t = time.perf_counter()
-            sel = farthest_point_sampling(ct, n)
-            rec["exact_s"] = round(time.perf_counter() - t, 3)
-            rec["exact_cv"] = round(uniformity_cv(cand[sel.numpy()]), 4)
-        print_json(rec)
+    for row in bench_template(field_path=args.field, steps=args.steps, threads=args.threads):
+        _out(args, row) if not args.json else print_json(row)
     return 0
