@@ -63,9 +63,8 @@ class SynthConfig:
         bending: bending stiffness.
         air_damping: air viscosity (Blender's default is 1).
         pin_stiffness: stiffness of the springs pulling pinned vertices to the skinned ones.
-        body_collision: whether the cloth collides with the body. A suit 1 cm off the body
-            cannot: where the thighs meet, collisions push the two layers between them
-            through a leg, which then leaves its trouser leg; its pin springs keep it on.
+        body_collision: whether the cloth collides with the body (without it, pin springs
+            alone keep the garment near the skinned one and parts may sink into the body).
     """
 
     outfit: str = "dress"
@@ -99,7 +98,7 @@ def outfit_defaults(outfit: str) -> dict:
     (CAPE-like: it follows the body, with small pose-dependent deviations).
     """
     if outfit == "tight":
-        return {"mass": 0.05, "pin_stiffness": 5.0, "body_collision": False}
+        return {"mass": 0.05, "pin_stiffness": 5.0, "collision_quality": 1}
     return {}
 
 

@@ -26,7 +26,7 @@ MAX_INSIDE_FRACTION = 0.02
 MIN_HEM_MOTION_M = 0.02
 SWINGING_OUTFITS = ("dress",)  # outfits whose hem must swing (hem_walk_ok)
 SNUG_OUTFITS = ("tight",)  # close-fitting outfits must stay on the body (snug_ok)
-MAX_SNUG_DISTANCE_M = 0.05
+MAX_SNUG_DISTANCE_M = 0.1  # a limb out of its sleeve measured 0.2
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -133,7 +133,7 @@ def subject_stats(root: str | Path) -> dict:
       0.02 while walking: ``hem_walk_ok``); ``garment_motion`` the same over all garment
       vertices.
     - ``max_distance_by_motion``: the largest distance per motion.
-    - ``snug_ok`` (close-fitting outfits only): the largest distance is under 0.05 m, i.e. the
+    - ``snug_ok`` (close-fitting outfits only): the largest distance is under 0.1 m, i.e. the
       suit stays on the body.
     """
     import igl

@@ -77,7 +77,7 @@ class NetworkConfig:
     grid_res: int = 0
     grid_channels: int = 8
     grid_levels: int = 2
-    grid_extent: float = 1.25
+    grid_extent: float = 1.5
     grid_init: float = 0.1
     grid_lr_mult: float = 10.0
 
@@ -108,11 +108,9 @@ class OccupancyNetwork(nn.Module):
         extra = 3 + c.cond_dim
         self.grids = nn.ParameterList()
         if c.grid_res > 0:
-            g = torch.Generator().manual_seed(1)
             for lv in range(c.grid_levels):
                 r = max(2, c.grid_res // 2 ** lv)
-                self.grids.append(nn.Parameter(
-                    c.grid_init * torch.randn(1, c.grid_channels, r, r, r, generator=g)))
+                self.grids.append(nn.Parameter(torch.zeros(1, c.grid_channels, r, r, r)))
         layers = []
         for i in range(c.depth + 1):
             d_in = 3 + c.grid_dim if i == 0 else c.width
@@ -137,7 +135,10 @@ class OccupancyNetwork(nn.Module):
                 nn.init.normal_(lin.weight, 0.0, math.sqrt(2.0) / math.sqrt(d_out))
                 nn.init.zeros_(lin.bias)
                 if i == 0 and c.grid_dim:
-                    lin.weight[:, 3:] = 0.0  # grid features start without effect
+                    # the grids start at zero, their columns small: the initial shape is the
+                    # sphere, and a cell no sample reaches keeps zero features, so the MLP's
+                    # smooth shape holds there (random grid values made floaters)
+                    lin.weight[:, 3:] = c.grid_init * lin.weight[:, 3:]
                 if i == c.skip_layer:
                     # the pose-embedding columns start at zero: the initial shape is pose-free
                     lin.weight[:, d_in - c.cond_dim:] = 0.0
@@ -151,6 +152,15 @@ class OccupancyNetwork(nn.Module):
                                align_corners=True).reshape(g.shape[1], -1).T
                  for g in self.grids]
         return torch.cat(feats, -1).reshape(*lead, -1)
+
+    def grid_smoothness(self) -> torch.Tensor:
+        """Mean squared difference of neighbouring grid cells, summed over levels and axes
+        (a total-variation-like prior that keeps the grids from memorising sample noise)."""
+        total = torch.zeros((), device=self.center.device)
+        for g in self.grids:
+            for ax in (2, 3, 4):
+                total = total + g.diff(dim=ax).pow(2).mean()
+        return total
 
     def param_groups(self, lr: float) -> list[dict]:
         """Adam parameter groups: the grids at ``lr * grid_lr_mult``, the rest at ``lr``."""

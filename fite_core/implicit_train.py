@@ -89,6 +89,7 @@ class TemplateTrainConfig:
     grid_channels: int = 8
     grid_levels: int = 2
     grid_lr_mult: float = 10.0
+    grid_smooth: float = 0.0
     steps: int = 3000
     batch_frames: int = 4
     points_per_frame: int = 1500
@@ -161,10 +162,18 @@ PROFILES: dict[str, dict[str, Any]] = {
                   pool_draws=4, lr_decay_start=1.0, checkpoint_every=500, log_every=20,
                   eval_every=1000, eval_frames=16, eval_points=5000, coarse_res=64,
                   low_res=256, high_res=512),
-    # the best template this 2-core machine gives in about 20 minutes, preparation included:
-    # 48 frames x 3675 samples searched once, 1500 iterations of 4 frames x 1000 samples
-    "cpu": dict(max_train_frames=48, pool_draws=1, points_per_frame=1000, steps=1500,
-                checkpoint_every=100, eval_every=250, eval_points=1000, threads=2),
+    # the best template this 2-core machine gives in about 20 minutes, preparation included.
+    # Measured on data/dress (2 loaded cores, 1 thread; test near-surface IoU; d_cham ratio =
+    # posed template / posed body): the plain 128x6 MLP reached IoU 0.53 after 150 its (28 s)
+    # where a 48^3 feature grid + 64x4 MLP reached 0.72 (11 s). Finer grids fit the samples
+    # better (64/32/16: 0.78) but memorise the ambiguous skirt region into hundreds of
+    # floaters (ratio 2.9-3.7); a 32^3 + 16^3 grid (zero-initialised) gives a clean dress
+    # (ratio 0.48 after 600 its, 24 s) at the same IoU. The fixed sample pool limits the IoU
+    # (batch IoU 0.94 vs test 0.79), so every frame gets 4 draws (Broyden: ~0.3 s per draw).
+    "cpu": dict(width=64, depth=4, skip_layer=2, grid_res=32, grid_levels=2, grid_channels=8,
+                lr=3e-3, lr_decay_start=0.4, lr_final=0.05, max_train_frames=96, pool_draws=4,
+                points_per_frame=2000, steps=4000, checkpoint_every=250, eval_every=1000,
+                eval_points=1000, threads=1, cond_mode="canonical"),
     # tests: a few seconds
     "tiny": dict(width=32, depth=4, skip_layer=2, steps=8, batch_frames=2,
                  points_per_frame=128, n_surface=200, n_focus=20, pool_draws=1,
@@ -516,6 +525,8 @@ def train_step(net: OccupancyNetwork, opt: torch.optim.Optimizer, pools: list[Fr
     logits = candidate_logits(net, xc, valid, emb)
     prob = aggregate_occupancy(logits, valid, "softmax", cfg.soft_blend)
     loss = F.binary_cross_entropy(prob.clamp(1e-6, 1 - 1e-6), occ)
+    if cfg.grid_smooth > 0 and len(net.grids):
+        loss = loss + cfg.grid_smooth * net.grid_smoothness()
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()

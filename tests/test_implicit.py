@@ -1,5 +1,6 @@
 """Stage one: correspondence search, marching cubes, resumable training, extraction."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -215,3 +216,100 @@ def test_subject_errors_are_clear(tmp_path, body, field):
     with pytest.raises(FiteError, match="another configuration"):
         train_template(subj3, tmp_path / "r3", _tiny(steps=2, width=16, eval_frames=0),
                        field=field, progress=False)
+
+
+def test_feature_grid_network_learns_a_shape_and_starts_as_the_sphere():
+    from fite_core.implicit import NetworkConfig, OccupancyNetwork
+
+    torch.manual_seed(0)
+    cfg = NetworkConfig(width=32, depth=3, skip_layer=1, weight_norm=False, grid_res=8,
+                        grid_levels=2, grid_channels=4)
+    net = OccupancyNetwork(cfg)
+    plain = OccupancyNetwork(dataclasses.replace(cfg, grid_res=0))
+    x = torch.rand(2000, 3) * 2 - 1
+    cond = torch.zeros(69)
+    # zero grids: the features vanish and the initial shape is the geometric-init sphere
+    # (approximately so at this small width), as without a grid
+    assert torch.count_nonzero(net.grid_features(x)) == 0
+    r = x.norm(dim=-1)
+    far = (r - 0.5).abs() > 0.1
+    for n in (net, plain):
+        inside = n(x, cond) > 0
+        assert (inside == (r < 0.5))[far].float().mean() > 0.85
+    # a box is learned, with the grid at its own learning rate
+    groups = net.param_groups(1e-3)
+    assert [g["lr_mult"] for g in groups] == [1.0, cfg.grid_lr_mult]
+    opt = torch.optim.Adam(groups)
+    target = ((x.abs() < torch.tensor([0.7, 0.3, 0.4])).all(-1)).float()
+    for _ in range(150):
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(net(x, cond), target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    acc = ((net(x, cond) > 0).float() == target).float().mean()
+    assert acc > 0.9
+    assert torch.count_nonzero(net.grid_features(x)) > 0
+    assert float(net.grid_smoothness().detach()) > 0.0
+
+
+def test_extraction_condition_modes():
+    from fite_core.extract import extraction_condition
+    from fite_core.implicit import pose_condition
+    from fite_core.lbs import canonical_pose
+
+    poses = np.stack([_pose(1), _pose(2)])
+    assert torch.allclose(extraction_condition("mean", poses),
+                          pose_condition(poses).mean(0))
+    assert torch.equal(extraction_condition("zero", poses), torch.zeros(69))
+    can = extraction_condition("canonical", poses)
+    assert can.shape == (69,) and torch.allclose(can, pose_condition(canonical_pose()))
+    assert can.abs().max() > 0  # the legs are opened
+    with pytest.raises(FiteError, match="condition"):
+        extraction_condition("median", poses)
+
+
+def test_frame_selection_by_motion_and_stable_seeds():
+    from fite_core.implicit_train import filter_motions, frame_seed
+
+    paths = [Path(f"{m}_{i:04d}.npz") for m in ("run", "squat", "walk") for i in range(3)]
+    assert [p.stem for p in filter_motions(paths, ("walk", "run"))] == \
+        ["run_0000", "run_0001", "run_0002", "walk_0000", "walk_0001", "walk_0002"]
+    assert filter_motions(paths, ()) == paths
+    assert frame_seed("walk_0001.npz", 3) == frame_seed("walk_0001.npz", 7)
+    assert frame_seed("walk_0001.npz") != frame_seed("walk_0002.npz")
+    assert frame_seed("walk_0001.npz", 10_000) >= 10_000
+
+
+def test_field_switch_trains_and_extracts_with_the_runs_field(tmp_path, body, capsys):
+    subj = _write_subject(tmp_path / "subj", body, n_train=2, n_test=0)
+    run = tmp_path / "ns"
+    assert fite_main(["template", "train", "--subject", str(subj), "--profile", "tiny",
+                      "--out", str(run), "--field", "nearest", "--steps", "3", "--quiet",
+                      "--json"]) == 0
+    from fite_core.implicit_train import load_run_config
+
+    cfg = load_run_config(run)
+    assert cfg.field == "nearest"
+    tpl, _ = extract_run(run, tmp_path / "ns.npz", n_points=200)
+    assert tpl.field_id.startswith("nearest")  # the run's field, nothing built
+    assert not (run / "field.npz").exists()
+    capsys.readouterr()
+    assert fite_main(["template", "train", "--subject", str(subj), "--profile", "tiny",
+                      "--out", str(tmp_path / "bad"), "--field", str(tmp_path / "none.npz"),
+                      "--quiet"]) != 0
+    err = capsys.readouterr().err
+    assert "skinning field not found" in err and "none.npz" in err
+
+
+def test_bench_template_rows(body):
+    from fite_core.implicit_train import bench_template
+
+    rows = bench_template(steps=1, threads=1, body=body, frames=2, points=200,
+                          fps_sizes=(400,))
+    cases = [r["case"] for r in rows]
+    assert cases == ["reference", "broyden_train_bones", "broyden_all_bones",
+                     "train_iterations", "fps"]
+    it = rows[3]
+    assert it["its_per_s_cached"] > 0 and it["ref_its_per_s_mlp_128x6_cached"] > 0
+    assert rows[1]["valid_fraction"] > 0.5
+    assert rows[4]["blocked_cv"] < rows[4]["random_cv"]

@@ -1,12 +1,11 @@
 """fite_blender.armature against fite_core.lbs: Blender's Armature modifier is LBS."""
 
+import bpy  # the 'blender' extra: make test installs it, so a missing bpy is a failure
 import numpy as np
 import pytest
 import torch
 
-bpy = pytest.importorskip("bpy", reason="the bpy module (pip extra 'blender') is needed")
-
-from fite_blender.armature import (  # noqa: E402
+from fite_blender.armature import (
     BODY_TO_BLENDER,
     apply_pose,
     build_body_rig,

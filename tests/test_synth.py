@@ -53,7 +53,7 @@ def test_outfit_defaults():
     tight = synth_config("tight", frames=5)
     assert tight.outfit == "tight" and tight.frames == 5
     assert tight.pin_stiffness > SynthConfig().pin_stiffness and tight.mass < SynthConfig().mass
-    assert not tight.body_collision and SynthConfig().body_collision
+    assert tight.collision_quality <= SynthConfig().collision_quality
 
 
 def test_garment_follows_the_rig_from_the_canonical_pose():
