@@ -44,7 +44,7 @@ class DemoRecipe:
     template_profile: str = "cpu"
     template_points: int = 20000
     avatar_profile: str = "cpu"
-    holdout_points: int = 8000
+    holdout_points: int = 5000
 
 
 def default_avatar_dir() -> Path:
@@ -71,6 +71,7 @@ def export_avatar(run_dir: Path, subject_dir: Path, out_dir: Path, recipe: DemoR
     import torch
 
     from fite_core.scans import open_subject
+    from fite_core.template import ClothedTemplate
 
     tmp = out_dir.with_name(out_dir.name + ".tmp")
     if tmp.exists():
@@ -81,9 +82,18 @@ def export_avatar(run_dir: Path, subject_dir: Path, out_dir: Path, recipe: DemoR
                                                   "features", "step", "config")}
     # inference only: no optimiser state, network weights in float16 (loading casts back)
     keep["nets"] = {k: v.half() if v.is_floating_point() else v for k, v in ck["nets"].items()}
+    # each template keeps only the points the avatar was trained on (index -> 0..n-1)
+    (tmp / "templates").mkdir()
+    keep["point_index"] = []
+    for info, idx in zip(ck["subjects"], ck["point_index"], strict=True):
+        tpl = ClothedTemplate.load(run_dir / info["template"])
+        sel = idx.numpy()
+        tpl = dataclasses.replace(tpl, points=tpl.points[sel], normals=tpl.normals[sel],
+                                  point_weights=tpl.point_weights[sel])
+        tpl.save(tmp / info["template"])
+        keep["point_index"].append(torch.arange(len(sel), dtype=idx.dtype))
     torch.save(keep, tmp / "checkpoint.pt")
     shutil.copy2(run_dir / "config.toml", tmp / "config.toml")
-    shutil.copytree(run_dir / "templates", tmp / "templates")
     # the held-out motion's simulated frames, as ground truth for the demo's metrics
     subject = open_subject(subject_dir)
     names = set(_split_names(subject_dir, "extrapolation"))

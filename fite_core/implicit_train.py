@@ -65,7 +65,13 @@ CACHE_VERSION = 1
 class TemplateTrainConfig:
     """Everything that decides a stage-one run (saved as ``RUN/config.toml``).
 
-    Network: ``width``, ``depth``, ``skip_layer``, ``cond_dim``, ``weight_norm``.
+    Network: ``width``, ``depth``, ``skip_layer``, ``cond_dim``, ``weight_norm``,
+    ``init_radius``, ``softplus_beta``; ``grid_res > 0`` adds the learned feature grid
+    (``grid_levels`` cubes of ``grid_channels``, learning ``grid_lr_mult`` times faster,
+    ``grid_smooth`` x neighbour-difference penalty) - see ``NetworkConfig`` and the ``cpu``
+    profile's measurements. Data: ``train_motions`` keeps only frames of those motions
+    (name prefixes; empty = all), ``field`` the skinning field (``diffused``, ``nearest``,
+    ``learned`` or a path, :data:`FIELD_CHOICES`).
     Schedule: ``steps`` iterations of ``batch_frames`` frames x ``points_per_frame`` samples,
     Adam ``lr``, decayed linearly to ``lr * lr_final`` over the last ``1 - lr_decay_start``
     of the run. Samples (``fite_core.scans.occupancy_samples``): ``pool_draws`` draws of

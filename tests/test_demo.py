@@ -83,6 +83,12 @@ def test_demo_end_to_end_and_blend_plays_without_fite_core(tmp_path):
     export_avatar(run, subject, avatar_dir, DemoRecipe(holdout="twist", holdout_points=300))
     assert (avatar_dir / HOLDOUT_FILE).exists() and (avatar_dir / "recipe.toml").exists()
     assert not (avatar_dir.with_name("avatar.tmp")).exists()
+    from fite_core.avatar import Avatar
+
+    exported, original = Avatar.load(avatar_dir), Avatar.load(run)
+    assert exported.template.num_points == exported.num_points == original.num_points
+    poses, transl = np.zeros((1, 72), np.float32), np.zeros((1, 3), np.float32)
+    assert np.abs(exported.pose(poses, transl)[0] - original.pose(poses, transl)[0]).max() < 2e-3
 
     out = tmp_path / "demo_out"
     result = run_demo(avatar_dir, out, strip_frames=2, samples=1, height=48)
