@@ -176,10 +176,13 @@ PROFILES: dict[str, dict[str, Any]] = {
     # floaters (ratio 2.9-3.7); a 32^3 + 16^3 grid (zero-initialised) gives a clean dress
     # (ratio 0.48 after 600 its, 24 s) at the same IoU. The fixed sample pool limits the IoU
     # (batch IoU 0.94 vs test 0.79), so every frame gets 4 draws (Broyden: ~0.3 s per draw).
+    # Full run, 96 frames x 4 draws (prep 111 s), 4000 its: IoU 0.828, d_cham ratio 0.51 (48
+    # test frames); with grid_smooth 1.0 (5.3 min): IoU 0.834, ratio 0.37, no hem floaters,
+    # but the hands come out ~10 cm short. Extraction condition: canonical 0.51, zero 0.60.
     "cpu": dict(width=64, depth=4, skip_layer=2, grid_res=32, grid_levels=2, grid_channels=8,
                 lr=3e-3, lr_decay_start=0.4, lr_final=0.05, max_train_frames=96, pool_draws=4,
                 points_per_frame=2000, steps=4000, checkpoint_every=250, eval_every=1000,
-                eval_points=1000, threads=1, cond_mode="canonical"),
+                eval_points=1000, threads=1, cond_mode="canonical", grid_smooth=1.0),
     # tests: a few seconds
     "tiny": dict(width=32, depth=4, skip_layer=2, steps=8, batch_frames=2,
                  points_per_frame=128, n_surface=200, n_focus=20, pool_draws=1,
