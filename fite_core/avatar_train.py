@@ -418,16 +418,23 @@ def evaluate_avatar(run: str | Path, subject_dir: str | Path, split: str = "test
     template alone on a subject's ``split``, averaged over frames."""
     from fite_core.avatar import Avatar
     from fite_core.metrics import point_metrics
+    from fite_core.template import face_normals, sample_mesh_surface
 
     av = Avatar.load(run, subject=subject, device=device)
     data = load_subject_frames(subject_dir, split)
     n = data.num_frames if max_frames is None else min(max_frames, data.num_frames)
-    fite, base = [], []
+    fite, base, mesh = [], [], []
+    faces = av.mesh_faces
     for i in range(n):
         pts, nrm = av.pose(data.poses[i:i + 1], data.transl[i:i + 1])
         bp, bn = av.pose_template(data.poses[i:i + 1], data.transl[i:i + 1])
         fite.append(point_metrics(pts[0], nrm[0], data.points[i], data.normals[i]))
         base.append(point_metrics(bp[0], bn[0], data.points[i], data.normals[i]))
+        # the template-topology mesh, scored on as many surface samples as the avatar's points
+        mv = av.pose_mesh(data.poses[i:i + 1], data.transl[i:i + 1])[0]
+        mp, fidx, _ = sample_mesh_surface(mv, faces, av.num_points, seed=i)
+        mesh.append(point_metrics(mp, face_normals(mv, faces)[fidx], data.points[i],
+                                  data.normals[i]))
 
     def mean(rows: list[dict[str, float]], key: str) -> float:
         return float(np.mean([r[key] for r in rows]))
@@ -438,6 +445,8 @@ def evaluate_avatar(run: str | Path, subject_dir: str | Path, split: str = "test
             "fite": {"d_cham": d_f, "d_cham_x1e5": d_f * 1e5, "s_cos": mean(fite, "s_cos")},
             "lbs_template": {"d_cham": d_b, "d_cham_x1e5": d_b * 1e5,
                              "s_cos": mean(base, "s_cos")},
+            "mesh": {"d_cham": mean(mesh, "d_cham"), "d_cham_x1e5": mean(mesh, "d_cham") * 1e5,
+                     "s_cos": mean(mesh, "s_cos")},
             "d_cham_reduction": float(1 - d_f / d_b) if d_b > 0 else float("nan")}
 
 
