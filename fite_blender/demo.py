@@ -312,6 +312,7 @@ def run_demo(avatar_dir: Path, out_dir: Path, strip_frames: int = 4, samples: in
             pngs.extend(Path(p) for p in batch.render_frames(scene, render_dir, (f, f)))
         _stitch(pngs, out_dir / "preview.png")
         blend = out_dir / "fite_demo.blend"
+        context.preferences.filepaths.save_version = 0  # no .blend1 backups beside it
         bpy.ops.wm.save_as_mainfile(filepath=str(blend))
         for mod in baked_obj.modifiers:  # a relative cache path keeps demo_out movable
             if mod.type == "MESH_CACHE":
