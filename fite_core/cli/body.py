@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fite_core.cli.common import print_json, progress
+from fite_core.cli.common import print_info, print_json, progress
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -50,12 +50,7 @@ def body_summary(body: object) -> dict:
 def body_info(args: argparse.Namespace) -> int:
     from fite_core.body import load_body
 
-    info = body_summary(load_body(args.body))
-    if args.json:
-        print_json(info)
-    else:
-        for k, v in info.items():
-            print(f"{k}: {v}")
+    print_info(body_summary(load_body(args.body)), args.json)
     return 0
 
 

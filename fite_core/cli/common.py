@@ -19,6 +19,15 @@ def print_json(obj: Any) -> None:
     sys.stdout.flush()
 
 
+def print_info(info: dict[str, Any], as_json: bool) -> None:
+    """A summary: one JSON line with ``--json``, else ``key: value`` lines."""
+    if as_json:
+        print_json(info)
+    else:
+        for k, v in info.items():
+            print(f"{k}: {v}")
+
+
 def _json_default(o: Any) -> Any:
     if hasattr(o, "tolist"):
         return o.tolist()

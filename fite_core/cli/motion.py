@@ -6,7 +6,7 @@ import argparse
 
 import numpy as np
 
-from fite_core.cli.common import print_json
+from fite_core.cli.common import print_info, print_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -49,12 +49,7 @@ def sequence_summary(seq: object) -> dict:
 def motion_info(args: argparse.Namespace) -> int:
     from fite_core.motion import load_motion
 
-    info = sequence_summary(load_motion(args.path, fps=args.fps))
-    if args.json:
-        print_json(info)
-    else:
-        for k, v in info.items():
-            print(f"{k}: {v}")
+    print_info(sequence_summary(load_motion(args.path, fps=args.fps)), args.json)
     return 0
 
 
