@@ -37,7 +37,13 @@ from fite_core.avatar import (
 )
 from fite_core.avatar_nets import GEOM_CHANNELS
 from fite_core.errors import FiteError
-from fite_core.fileio import atomic_path, config_from_dict, load_config, save_config
+from fite_core.fileio import (
+    atomic_path,
+    config_from_dict,
+    load_config,
+    read_log_upto,
+    save_config,
+)
 from fite_core.posmap import PosmapConfig
 from fite_core.template import ClothedTemplate
 
@@ -158,15 +164,7 @@ def _trim_log(path: Path, step: int) -> None:
     """Drop log lines written after the checkpoint being resumed from."""
     if not path.exists():
         return
-    keep = []
-    for line in path.read_text("utf-8").splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if "event" in rec or int(rec.get("step", 0)) > step:
-            continue
-        keep.append(line)
+    keep = read_log_upto(path, step)
     with atomic_path(path) as tmp:
         tmp.write_text("".join(x + "\n" for x in keep), "utf-8")
 

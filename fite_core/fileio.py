@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
 import os
 import tempfile
 import tomllib
@@ -108,6 +109,23 @@ def require_array(
         raise FiteError("non-finite values", path=path, field=key, expected="finite numbers",
                         found=f"{bad} NaN/inf")
     return arr
+
+
+def read_log_upto(path: str | Path, step: int) -> list[str]:
+    """The lines of a run's ``log.jsonl`` logged at or before ``step`` (what a run resumed
+    from that step's checkpoint keeps); event lines and unreadable lines are dropped."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    keep = []
+    for line in path.read_text("utf-8").splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if "step" in rec and "event" not in rec and int(rec["step"]) <= step:
+            keep.append(line)
+    return keep
 
 
 # ---------------------------------------------------------------- TOML configs

@@ -31,6 +31,7 @@ from fite_core.fileio import (
     atomic_path,
     config_from_dict,
     load_npz,
+    read_log_upto,
     read_toml,
     require_array,
     save_config,
@@ -465,20 +466,6 @@ def build_network(cfg: TemplateTrainConfig, body: BodyModel) -> OccupancyNetwork
     return OccupancyNetwork(cfg.network(), center=center.tolist(), scale=scale)
 
 
-def _read_log(path: Path, upto: int) -> list[str]:
-    if not path.exists():
-        return []
-    keep = []
-    for line in path.read_text("utf-8").splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if "step" in rec and "event" not in rec and int(rec["step"]) <= upto:
-            keep.append(line)
-    return keep
-
-
 def save_checkpoint(path: Path, net: OccupancyNetwork, opt: torch.optim.Optimizer, step: int,
                     elapsed: float, cfg: TemplateTrainConfig) -> None:
     """Atomic checkpoint: model, optimiser, step, RNG state, elapsed time, config."""
@@ -669,7 +656,7 @@ def train_template(
         step, elapsed = int(ckpt["step"]), float(ckpt["elapsed"])
         torch.set_rng_state(ckpt["rng"])
     log_path = run / LOG_FILE
-    lines = _read_log(log_path, step)
+    lines = read_log_upto(log_path, step)
     write_text_atomic(log_path, "".join(line + "\n" for line in lines))
     if step == 0:
         _append(log_path, {"event": "start", "step": 0, "total": cfg.steps, "loss": math.nan,
