@@ -81,6 +81,17 @@ def load_npz(path: str | Path) -> dict[str, np.ndarray]:
         ) from exc
 
 
+def load_npz_format(path: str | Path, tag: str, what: str) -> dict[str, np.ndarray]:
+    """:func:`load_npz`, then check the archive's ``format`` tag: a file of another kind is a
+    :class:`FiteError` saying "not a <what>"."""
+    data = load_npz(path)
+    fmt = str(data.get("format", ""))
+    if fmt != tag:
+        raise FiteError(f"not a {what}", path=path, field="format", expected=tag,
+                        found=fmt or "missing")
+    return data
+
+
 def require_array(
     data: dict[str, np.ndarray],
     key: str,

@@ -44,7 +44,7 @@ from fite_core.errors import FiteError
 from fite_core.fileio import (
     atomic_path,
     load_config,
-    load_npz,
+    load_npz_format,
     require_array,
     save_config,
     save_npz_atomic,
@@ -194,11 +194,7 @@ class LearnedSkinningField(nn.Module):
     def load(cls, path: str | Path, body: BodyModel | None = None) -> LearnedSkinningField:
         """Read :meth:`save`'s file; refuses a field built for another body when ``body``."""
         path = Path(path)
-        data = load_npz(path)
-        fmt = str(data.get("format", ""))
-        if fmt != FIELD_FORMAT:
-            raise FiteError("not a learned skinning field", path=path, field="format",
-                            expected=FIELD_FORMAT, found=fmt or "missing")
+        data = load_npz_format(path, FIELD_FORMAT, "learned skinning field")
         body_id = str(data.get("body_id", ""))
         if body is not None and body_id and body_id != body.fingerprint():
             raise FiteError("the skinning field was built for another body", path=path,

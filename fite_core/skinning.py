@@ -36,7 +36,7 @@ from fite_core.body import NUM_JOINTS, BodyModel, load_body
 from fite_core.errors import FiteError
 from fite_core.fileio import (
     config_from_dict,
-    load_npz,
+    load_npz_format,
     require_array,
     save_npz_atomic,
     to_toml,
@@ -306,11 +306,7 @@ class SkinningField:
     def load(cls, path: str | Path, body: BodyModel | None = None) -> SkinningField:
         """Read a field; with ``body``, refuse a field built for another body."""
         path = Path(path)
-        data = load_npz(path)
-        fmt = str(data.get("format", ""))
-        if fmt != FIELD_FORMAT:
-            raise FiteError("not a skinning field file", path=path, field="format",
-                            expected=FIELD_FORMAT, found=fmt or "missing")
+        data = load_npz_format(path, FIELD_FORMAT, "skinning field file")
         res = int(require_array(data, "resolution", path, (), dtype_kind="iu"))
         if res < 4:
             raise FiteError("bad resolution", path=path, field="resolution", expected=">= 4",

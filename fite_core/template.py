@@ -16,7 +16,7 @@ import torch
 from fite_core.body import NUM_JOINTS, BodyModel
 from fite_core.errors import FiteError
 from fite_core.fileio import (
-    load_npz,
+    load_npz_format,
     read_toml,
     require_array,
     save_npz_atomic,
@@ -93,11 +93,7 @@ class ClothedTemplate:
     @classmethod
     def load(cls, path: str | Path) -> ClothedTemplate:
         path = Path(path)
-        data = load_npz(path)
-        fmt = str(data.get("format", ""))
-        if fmt != TEMPLATE_FORMAT:
-            raise FiteError("not a clothed template package", path=path, field="format",
-                            expected=TEMPLATE_FORMAT, found=fmt or "missing")
+        data = load_npz_format(path, TEMPLATE_FORMAT, "clothed template package")
         kwargs: dict[str, Any] = {}
         for name, shape, kind in cls.ARRAY_FIELDS:
             kwargs[name] = require_array(data, name, path, shape, dtype_kind=kind)
