@@ -70,6 +70,7 @@ def export_avatar(run_dir: Path, subject_dir: Path, out_dir: Path, recipe: DemoR
     ground truth (subsampled, float16) into ``out_dir``, atomically replacing it."""
     import torch
 
+    from fite_core.avatar_mesh import MESH_MASK_CONFIG_FILE, MESH_MASK_FILE
     from fite_core.scans import open_subject
     from fite_core.template import ClothedTemplate
 
@@ -94,6 +95,9 @@ def export_avatar(run_dir: Path, subject_dir: Path, out_dir: Path, recipe: DemoR
         keep["point_index"].append(torch.arange(len(sel), dtype=idx.dtype))
     torch.save(keep, tmp / "checkpoint.pt")
     shutil.copy2(run_dir / "config.toml", tmp / "config.toml")
+    for name in (MESH_MASK_FILE, MESH_MASK_CONFIG_FILE):  # which template faces the mesh keeps
+        if (run_dir / name).exists():
+            shutil.copy2(run_dir / name, tmp / name)
     # the held-out motion's simulated frames, as ground truth for the demo's metrics
     subject = open_subject(subject_dir)
     names = set(_split_names(subject_dir, "extrapolation"))

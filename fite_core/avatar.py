@@ -25,11 +25,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from fite_core.avatar_mesh import compact_faces, load_mesh_mask
 from fite_core.avatar_nets import GEOM_CHANNELS, AvatarNets
 from fite_core.body import BodyModel
 from fite_core.errors import FiteError
 from fite_core.fileio import load_config
-from fite_core.lbs import relative_transforms
+from fite_core.lbs import relative_transforms, skin_points
 from fite_core.posmap import PosmapConfig, PosmapRenderer
 from fite_core.template import ClothedTemplate
 
@@ -45,7 +46,10 @@ class AvatarConfig:
     ``steps = 0`` means ``epochs`` x batches per epoch. ``num_points = 0``: every template
     point; ``scan_points = 0``: every scan point per frame (else a fresh random subset each
     step). ``normal_start``: fraction of training before which ``lambda_n`` is
-    ``lambda_n_early`` (250 of 400 epochs in the paper).
+    ``lambda_n_early`` (250 of 400 epochs in the paper). ``lr_decay``: the final fraction of
+    training over which both learning rates fall (half cosine) to 5 % (0 = constant, the
+    paper's). ``mesh_knn``: neighbours whose features a mesh vertex takes;
+    ``mesh_smooth``: smoothing passes over the mesh output's displacements from plain LBS.
     """
 
     profile: str = "paper"
@@ -60,6 +64,7 @@ class AvatarConfig:
     steps: int = 0
     lr_net: float = 3e-4
     lr_feat: float = 5e-4
+    lr_decay: float = 0.0
     lambda_p: float = 1e4
     lambda_n: float = 1.0
     lambda_n_early: float = 1e-6
@@ -71,6 +76,7 @@ class AvatarConfig:
     checkpoint_every: int = 200
     log_every: int = 10
     mesh_knn: int = 8
+    mesh_smooth: int = 10
     seed: int = 0
 
 
@@ -81,7 +87,7 @@ PROFILES: dict[str, dict[str, Any]] = {
     # normal-loss switch for the short schedule; about 20 minutes on the loaded 2-core machine)
     "cpu": {"profile": "cpu", "resolution": 64, "unet_depth": 6, "num_points": 2000,
             "scan_points": 3000, "epochs": 0, "steps": 300, "lr_net": 1e-3, "lr_feat": 1e-3,
-            "normal_start": 0.3, "checkpoint_every": 20, "log_every": 5},
+            "lr_decay": 0.5, "normal_start": 0.3, "checkpoint_every": 20, "log_every": 5},
     # seconds, for tests and smoke runs
     "tiny": {"profile": "tiny", "resolution": 32, "unet_depth": 5, "unet_width": 4,
              "decoder_width": 32, "num_points": 300, "scan_points": 400, "batch_size": 2,
@@ -169,6 +175,32 @@ class SubjectState:
         return relative_transforms(poses, self.canonical_pose, self.joints, self.parents)
 
 
+def smooth_vertex_values(values: np.ndarray, faces: np.ndarray, passes: int) -> np.ndarray:
+    """``passes`` rounds of ``v <- (v + mean of the mesh neighbours' v) / 2``.
+
+    ``values [T, V, C]`` per frame and vertex, ``faces [F, 3]``; returns the same shape.
+    """
+    import scipy.sparse as sp
+
+    t, n, c = values.shape
+    i = faces[:, [0, 1, 2, 1, 2, 0]].ravel()
+    j = faces[:, [1, 2, 0, 0, 1, 2]].ravel()
+    adj = sp.csr_matrix((np.ones(len(i)), (i, j)), shape=(n, n))
+    adj.data[:] = 1.0  # an edge shared by two faces counts once
+    deg = np.maximum(np.asarray(adj.sum(1)).ravel(), 1.0)
+    step = 0.5 * (sp.identity(n, format="csr") + sp.diags(1.0 / deg) @ adj)
+    flat = values.transpose(1, 0, 2).reshape(n, t * c).astype(np.float64)
+    for _ in range(passes):
+        flat = step @ flat
+    return flat.reshape(n, t, c).transpose(1, 0, 2).astype(values.dtype)
+
+
+def rotate(rot: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Per-point ``rot [..., 3, 3] @ v [..., 3]`` as an elementwise product (many batched 3x3
+    matmuls are several times slower on CPU)."""
+    return (rot * v[..., None, :]).sum(-1)
+
+
 def decode_points(
     nets: AvatarNets,
     subject: SubjectState,
@@ -218,9 +250,9 @@ def decode_points(
     a = (weights @ t.reshape(b, 24, 16)).reshape(b, n, 4, 4)
     rot, trn = a[..., :3, :3], a[..., :3, 3]
     base = canon + corr
-    pts = (rot @ (base[None] + r)[..., None])[..., 0] + trn
+    pts = rotate(rot, base[None] + r) + trn
     pts = pts + transl[:, None]
-    nrm_w = (rot @ nrm[..., None])[..., 0]
+    nrm_w = rotate(rot, nrm)
     nrm_w = nrm_w / nrm_w.norm(dim=-1, keepdim=True).clamp_min(1e-8)
     return {"points": pts, "normals": nrm_w, "offset": r, "correction": corr}
 
@@ -232,8 +264,8 @@ def lbs_template(subject: SubjectState, poses: torch.Tensor, transl: torch.Tenso
     t = subject.transforms(poses)
     a = (subject.weights @ t.reshape(b, 24, 16)).reshape(b, n, 4, 4)
     rot, trn = a[..., :3, :3], a[..., :3, 3]
-    pts = (rot @ subject.points[None, :, :, None])[..., 0] + trn + transl[:, None]
-    nrm = (rot @ subject.normals[None, :, :, None])[..., 0]
+    pts = rotate(rot, subject.points[None]) + trn + transl[:, None]
+    nrm = rotate(rot, subject.normals[None])
     return pts, nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-8)
 
 
@@ -269,7 +301,7 @@ class Avatar:
 
     def __init__(self, run_dir: Path, config: AvatarConfig, nets: AvatarNets,
                  states: list[SubjectState], features: list[torch.Tensor], subject: int,
-                 device: torch.device) -> None:
+                 device: torch.device, mesh_keep: np.ndarray | None = None) -> None:
         self.run_dir = run_dir
         self.config = config
         self.nets = nets.eval()
@@ -278,14 +310,18 @@ class Avatar:
         self.subject_index = subject
         self.device = device
         self._mesh: tuple[torch.Tensor, ...] | None = None
+        self.mesh_vertex_index, self._mesh_faces = compact_faces(
+            np.asarray(states[subject].template.mesh_faces), mesh_keep)
         st = states[subject]
         self._preview_order = torch.as_tensor(
             np.random.default_rng(0).permutation(st.num_points), device=device)
 
     @classmethod
     def load(cls, run_dir: str | Path, subject: int | str = 0,
-             device: str | torch.device | None = None) -> Avatar:
-        """Load a run folder (``config.toml`` + ``checkpoint.pt`` + ``templates/``)."""
+             device: str | torch.device | None = None, mesh_mask: bool = True) -> Avatar:
+        """Load a run folder (``config.toml`` + ``checkpoint.pt`` + ``templates/``, and
+        ``mesh_mask.npz`` when there, unless ``mesh_mask`` is False:
+        :mod:`fite_core.avatar_mesh`)."""
         run_dir = Path(run_dir)
         ck_path = run_dir / "checkpoint.pt"
         if not ck_path.exists():
@@ -303,7 +339,9 @@ class Avatar:
         if not 0 <= subject < len(states):
             raise FiteError("subject index out of range", path=run_dir, field="subject",
                             expected=f"0..{len(states) - 1}", found=str(subject))
-        return cls(run_dir, config, nets, states, feats, subject, dev)
+        keep = load_mesh_mask(run_dir, subject, len(states[subject].template.mesh_faces)) \
+            if mesh_mask else None
+        return cls(run_dir, config, nets, states, feats, subject, dev, keep)
 
     @property
     def state(self) -> SubjectState:
@@ -323,7 +361,9 @@ class Avatar:
 
     @property
     def mesh_faces(self) -> np.ndarray:
-        return np.asarray(self.template.mesh_faces, dtype=np.int64)
+        """``[Fk, 3]`` faces of the posed mesh, indexing :meth:`pose_mesh`'s vertices: the
+        template mesh's faces that the run's mesh mask keeps (all without one)."""
+        return self._mesh_faces
 
     def posmaps(self, pose: Any) -> np.ndarray:
         """The four posmaps ``[4, 3, H, W]`` of one pose ``[72]``."""
@@ -362,22 +402,25 @@ class Avatar:
     def _mesh_inputs(self) -> tuple[torch.Tensor, ...]:
         if self._mesh is None:
             st = self.state
-            mv = np.asarray(self.template.mesh_vertices, dtype=np.float32)
+            vi = self.mesh_vertex_index
+            mv = np.asarray(self.template.mesh_vertices, dtype=np.float32)[vi]
             feats = idw_features(st.points_np, self.features[self.subject_index].cpu().numpy(),
                                  mv, k=self.config.mesh_knn)
             self._mesh = (
                 torch.as_tensor(feats, device=self.device),
                 torch.as_tensor(mv, device=self.device),
-                torch.as_tensor(np.asarray(self.template.mesh_weights, dtype=np.float32),
+                torch.as_tensor(np.asarray(self.template.mesh_weights, dtype=np.float32)[vi],
                                 device=self.device),
                 torch.as_tensor(st.renderer.project(mv), device=self.device),
             )
         return self._mesh
 
     def pose_mesh(self, poses: Any, transl: Any, frame_batch: int = 4) -> np.ndarray:
-        """Template-topology mesh vertices ``[T, Vm, 3]`` (faces: :attr:`mesh_faces`): the
-        decoder evaluated at the template mesh vertices, with geometric features carried
-        over by kNN inverse-distance weighting."""
+        """Template-topology mesh vertices ``[T, Vk, 3]`` (faces: :attr:`mesh_faces`): the
+        decoder evaluated at the template mesh vertices that a kept face uses
+        (:attr:`mesh_vertex_index`), with geometric features carried over by kNN
+        inverse-distance weighting; its displacements from plain LBS are then smoothed
+        over the mesh (``config.mesh_smooth`` passes)."""
         feats, mv, mw, uv = self._mesh_inputs()
         p, t = check_motion(poses, transl)
         out = []
@@ -387,7 +430,22 @@ class Avatar:
                     self.device), t[i:i + frame_batch].to(self.device), canon=mv, weights=mw,
                     uv=uv)
                 out.append(o["points"].float().cpu().numpy())
-        return np.concatenate(out)
+        verts = np.concatenate(out)
+        if self.config.mesh_smooth > 0:
+            skinned = self.pose_mesh_lbs(poses, transl)
+            verts = skinned + smooth_vertex_values(verts - skinned, self.mesh_faces,
+                                                   self.config.mesh_smooth)
+        return verts
+
+    def pose_mesh_lbs(self, poses: Any, transl: Any) -> np.ndarray:
+        """The mesh vertices of :meth:`pose_mesh` posed by plain LBS with their own weights
+        (no stage two) ``[T, Vk, 3]``."""
+        _, mv, mw, _ = self._mesh_inputs()
+        p, t = check_motion(poses, transl)
+        with torch.inference_mode():
+            out = skin_points(mv[None].expand(p.shape[0], -1, -1), mw,
+                              self.state.transforms(p.to(self.device)), t.to(self.device))
+        return out.float().cpu().numpy()
 
     def pose_template(self, poses: Any, transl: Any) -> tuple[np.ndarray, np.ndarray]:
         """The LBS-posed template points alone (baseline) ``[T, N, 3]`` x 2."""

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -103,6 +104,19 @@ def frame_losses(pred: torch.Tensor, pred_n: torch.Tensor, gt: torch.Tensor, gt_
     m2s = (((pred - gt[i_m2s]) * m).sum(-1) ** 2).mean()
     normal = (pred_n - m).abs().sum(-1).mean()
     return {"s2m": s2m, "m2s": m2s, "normal": normal}
+
+
+LR_FLOOR = 0.05
+
+
+def lr_factor(config: AvatarConfig, step: int, total: int) -> float:
+    """The learning-rate multiplier at ``step`` of ``total``: 1, then over the final
+    ``config.lr_decay`` of training a half cosine down to :data:`LR_FLOOR`."""
+    start = (1.0 - config.lr_decay) * total
+    if config.lr_decay <= 0 or step < start or total <= 0:
+        return 1.0
+    t = min(1.0, (step - start) / max(total - start, 1e-9))
+    return LR_FLOOR + (1.0 - LR_FLOOR) * 0.5 * (1.0 + math.cos(math.pi * t))
 
 
 def lambda_n_at(config: AvatarConfig, step: int, total: int) -> float:
@@ -253,6 +267,10 @@ class Trainer:
         if not torch.isfinite(loss):
             raise FiteError("training diverged (non-finite loss)", path=self.run_dir,
                             field="loss", found=str(loss.item()), expected="a finite loss")
+        factor = lr_factor(cfg, self.step, total)
+        bases = ([cfg.lr_net] if self.train_networks else []) + [cfg.lr_feat]
+        for group, base in zip(self.optim.param_groups, bases, strict=True):
+            group["lr"] = base * factor
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
         self.optim.step()
@@ -366,7 +384,18 @@ def train_avatar(
                 for d, p in zip(data, subject_dirs, strict=True)]
     trainer = _open_run(Path(out), config, subjects, [Path(p) for p in template_paths],
                         _device(device), True, resume)
-    return run_training(trainer, data, stop_after, progress)
+    return finish_run(Path(out), run_training(trainer, data, stop_after, progress), data, device)
+
+
+def finish_run(run_dir: Path, last: dict[str, Any], data: list[SubjectFrames],
+               device: str | torch.device | None) -> dict[str, Any]:
+    """After the final step: fit the mesh mask (:mod:`fite_core.avatar_mesh`) unless the run
+    folder has one. ``last`` is :func:`run_training`'s record, returned."""
+    from fite_core.avatar_mesh import MESH_MASK_FILE, fit_mesh_masks
+
+    if last.get("event") == "done" and not (run_dir / MESH_MASK_FILE).exists():
+        fit_mesh_masks(run_dir, data, device=device)
+    return last
 
 
 def fit_scan(
@@ -403,7 +432,7 @@ def fit_scan(
         with torch.no_grad():
             trainer.features[0].copy_(torch.as_tensor(init, device=dev))
         trainer.make_optimizer()
-    return run_training(trainer, data, None, progress)
+    return finish_run(out, run_training(trainer, data, None, progress), data, device)
 
 
 # ------------------------------------------------------------------- evaluation
@@ -413,26 +442,27 @@ def evaluate_avatar(run: str | Path, subject_dir: str | Path, split: str = "test
                     subject: int | str = 0, device: str | torch.device | None = None,
                     max_frames: int | None = None) -> dict[str, Any]:
     """Point metrics (``fite_core.metrics.point_metrics``) of FITE and of the LBS-posed
-    template alone on a subject's ``split``, averaged over frames."""
+    template alone on a subject's ``split``, averaged over frames; and of the
+    template-topology mesh: ``mesh`` on 200k surface samples (DESIGN.md section 9),
+    ``mesh_equal_samples`` on as many samples as the avatar has points."""
     from fite_core.avatar import Avatar
+    from fite_core.avatar_mesh import mesh_point_metrics
     from fite_core.metrics import point_metrics
-    from fite_core.template import face_normals, sample_mesh_surface
 
     av = Avatar.load(run, subject=subject, device=device)
     data = load_subject_frames(subject_dir, split)
     n = data.num_frames if max_frames is None else min(max_frames, data.num_frames)
-    fite, base, mesh = [], [], []
+    fite, base, mesh, mesh_few = [], [], [], []
     faces = av.mesh_faces
     for i in range(n):
         pts, nrm = av.pose(data.poses[i:i + 1], data.transl[i:i + 1])
         bp, bn = av.pose_template(data.poses[i:i + 1], data.transl[i:i + 1])
         fite.append(point_metrics(pts[0], nrm[0], data.points[i], data.normals[i]))
         base.append(point_metrics(bp[0], bn[0], data.points[i], data.normals[i]))
-        # the template-topology mesh, scored on as many surface samples as the avatar's points
         mv = av.pose_mesh(data.poses[i:i + 1], data.transl[i:i + 1])[0]
-        mp, fidx, _ = sample_mesh_surface(mv, faces, av.num_points, seed=i)
-        mesh.append(point_metrics(mp, face_normals(mv, faces)[fidx], data.points[i],
-                                  data.normals[i]))
+        mesh.append(mesh_point_metrics(mv, faces, data.points[i], data.normals[i], seed=i))
+        mesh_few.append(mesh_point_metrics(mv, faces, data.points[i], data.normals[i],
+                                           samples=av.num_points, seed=i))
 
     def mean(rows: list[dict[str, float]], key: str) -> float:
         return float(np.mean([r[key] for r in rows]))
@@ -443,8 +473,10 @@ def evaluate_avatar(run: str | Path, subject_dir: str | Path, split: str = "test
             "fite": {"d_cham": d_f, "d_cham_x1e5": d_f * 1e5, "s_cos": mean(fite, "s_cos")},
             "lbs_template": {"d_cham": d_b, "d_cham_x1e5": d_b * 1e5,
                              "s_cos": mean(base, "s_cos")},
-            "mesh": {"d_cham": mean(mesh, "d_cham"), "d_cham_x1e5": mean(mesh, "d_cham") * 1e5,
-                     "s_cos": mean(mesh, "s_cos")},
+            **{key: {"d_cham": mean(rows, "d_cham"), "d_cham_x1e5": mean(rows, "d_cham") * 1e5,
+                     "s_cos": mean(rows, "s_cos")}
+               for key, rows in (("mesh", mesh), ("mesh_equal_samples", mesh_few))},
+            "mesh_faces": int(len(faces)), "template_faces": int(len(av.template.mesh_faces)),
             "d_cham_reduction": float(1 - d_f / d_b) if d_b > 0 else float("nan")}
 
 

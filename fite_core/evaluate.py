@@ -47,7 +47,7 @@ VARIANT_DIRS: dict[str, str] = {"POP+PPE": "pop_ppe", "FITE-LS": "fite_ls",
 SPLIT_KINDS: tuple[str, ...] = ("interpolation", "extrapolation")
 SPLITS_FILE = "splits.toml"
 D_CHAM_SCALE = 1e5
-FIELD_RESOLUTION: dict[str, int] = {"tiny": 16, "cpu": 128, "paper": 256}
+FIELD_RESOLUTION: dict[str, int] = {"tiny": 16, "cpu": 96, "paper": 256}
 """Diffused-field grid per profile (the reference's is 256^3)."""
 ROW_KEYS: tuple[str, ...] = ("variant", "outfit", "split", "d_cham", "s_cos", "uniformity_cv",
                              "frames")
@@ -261,7 +261,7 @@ def prepare_template(subject_dir: str | Path, variant: str, report_dir: str | Pa
         else:
             from fite_core.skinning import SkinningField
 
-            res = config.field_resolution or FIELD_RESOLUTION.get(config.profile, 128)
+            res = config.field_resolution or FIELD_RESOLUTION.get(config.profile, 96)
             fpath = diffused_field_path(report_dir, body, res, progress)
             if not run_finished(vr.template_run):
                 train_template(subject.root, vr.template_run, tcfg, field_path=fpath,
@@ -685,6 +685,15 @@ def run_evaluation(subject_dirs: Sequence[str | Path], out_dir: str | Path, conf
     notes = [f"profile `{config.profile}`, split `{config.split}`; frames per cell in "
              "results.json"]
     notes += [f"{n}: split kinds from {src}" for n, src in split_sources.items()]
+    if "FITE-LS" in variants:
+        from fite_core.learned_skinning import ls_profile_config
+
+        ls_steps = ls_profile_config(config.profile).steps or _template_config(
+            config.profile).steps
+        notes.append(f"FITE-LS: stage one for {ls_steps} steps, re-searching correspondences "
+                     "under the learned field every step; FITE and FITE-NS: "
+                     f"{_template_config(config.profile).steps} steps with correspondences "
+                     "searched once (about the same wall time)")
     if "LBS" in variants:
         notes.append("LBS: FITE's template points (as many as FITE's avatar uses) posed by "
                      "their skinning weights, no stage two")

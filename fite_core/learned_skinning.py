@@ -72,7 +72,9 @@ class LearnedSkinningConfig:
     ``pretrain_noise`` metres (target: the nearest body vertex's weights).
     Joint training: Adam ``lr`` for the skinning network; for the first
     ``body_weight_fraction`` of the steps a term ``lambda_body`` x the same fit keeps the field
-    near the body (SNARF's early bone-weight loss).
+    near the body (SNARF's early bone-weight loss). ``steps`` > 0 replaces stage one's step
+    count (each step re-searches its correspondences, about 9x the cost of a step with
+    cached ones: the ``cpu`` profile gives FITE-LS the wall time of FITE's stage one).
     """
 
     width: int = 128
@@ -84,6 +86,7 @@ class LearnedSkinningConfig:
     pretrain_points: int = 4096
     pretrain_noise: float = 0.01
     lr: float = 1e-4
+    steps: int = 0
     lambda_body: float = 1.0
     body_weight_fraction: float = 0.25
     body_points: int = 1024
@@ -92,7 +95,7 @@ class LearnedSkinningConfig:
 
 LS_PROFILES: dict[str, dict[str, Any]] = {
     "paper": dict(pretrain_steps=2000),
-    "cpu": dict(),
+    "cpu": dict(steps=450),
     "tiny": dict(width=16, depth=2, pretrain_steps=20, pretrain_points=256, body_points=128),
 }
 
@@ -466,8 +469,8 @@ def ls_train_step(net: Any, field: LearnedSkinningField, opt: torch.optim.Optimi
         body_term = body_weight_loss(field, pts, tgt)
         loss = loss + ls_cfg.lambda_body * body_term
     lr = lr_at(cfg, step)
-    opt.param_groups[0]["lr"] = lr
-    opt.param_groups[1]["lr"] = ls_cfg.lr * lr / cfg.lr
+    for group in opt.param_groups:  # the occupancy network's groups, then the skinning field
+        group["lr"] = lr * group.get("lr_mult", 1.0)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
@@ -496,6 +499,7 @@ def train_template_ls(subject_dir: str | Path, run_dir: str | Path, config: Any 
         LOG_FILE,
         build_frame_pool,
         build_network,
+        filter_motions,
         load_checkpoint,
         load_run_config,
         profile_config,
@@ -508,6 +512,10 @@ def train_template_ls(subject_dir: str | Path, run_dir: str | Path, config: Any 
     if config is None:
         config = load_run_config(run) if (run / CONFIG_FILE).exists() else profile_config("cpu")
     cfg = dataclasses.replace(config, cache_correspondences=False)
+    if ls_config is None and (run / SKINNING_CONFIG_FILE).exists():
+        ls_config = load_config(LearnedSkinningConfig, run / SKINNING_CONFIG_FILE)
+    if ls_config is not None and ls_config.steps > 0:
+        cfg = dataclasses.replace(cfg, steps=int(ls_config.steps))
     if ls_config is None:
         ls_path = run / SKINNING_CONFIG_FILE
         ls_config = load_config(LearnedSkinningConfig, ls_path) if ls_path.exists() \
@@ -515,7 +523,8 @@ def train_template_ls(subject_dir: str | Path, run_dir: str | Path, config: Any 
     device = default_device()
     subject = open_subject(subject_dir)
     body = subject.load_body()
-    paths = select_frames(subject.frame_paths("train"), cfg.max_train_frames)
+    paths = select_frames(filter_motions(subject.frame_paths("train"), cfg.train_motions),
+                          cfg.max_train_frames)
     if not paths:
         raise FiteError("the subject has no training frames", path=subject.root / "train",
                         expected="one or more *.npz frames", found="none")
@@ -544,8 +553,9 @@ def train_template_ls(subject_dir: str | Path, run_dir: str | Path, config: Any 
     prep_s = time.perf_counter() - t0
 
     net = build_network(cfg, body).to(device)
-    opt = torch.optim.Adam([{"params": list(net.parameters()), "lr": cfg.lr},
-                            {"params": list(field.parameters()), "lr": ls_config.lr}])
+    opt = torch.optim.Adam(net.param_groups(cfg.lr) + [
+        {"params": list(field.parameters()), "lr": ls_config.lr,
+         "lr_mult": ls_config.lr / cfg.lr}])
     step, elapsed = 0, 0.0
     if ckpt is not None:
         net.load_state_dict(ckpt["model"])

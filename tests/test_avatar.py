@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import math
 
@@ -13,6 +14,7 @@ from fite_core.avatar import (
     make_nets,
     procedural_body,
     profile_config,
+    smooth_vertex_values,
 )
 from fite_core.avatar_train import fit_scan, train_avatar
 from fite_core.cli import main
@@ -133,8 +135,8 @@ def test_pose_shapes_budget_and_mesh(setup):
     assert dist.max() < 1e-5
     assert np.array_equal(av.pose(poses, transl, points=50)[0], small)
     mv = av.pose_mesh(poses, transl)
-    assert mv.shape == (3, len(av.template.mesh_vertices), 3)
-    assert av.mesh_faces.max() < mv.shape[1]
+    assert mv.shape == (3, len(av.mesh_vertex_index), 3)
+    assert av.mesh_faces.max() == mv.shape[1] - 1
     assert av.posmaps(poses[0]).shape == (4, 3, 32, 32)
 
 
@@ -260,3 +262,79 @@ def test_inference_fast_path_matches_module_path():
         fast = nets.decoder(x), nets.correction(z)
     for a, b in zip((*slow[0], slow[1]), (*fast[0], fast[1]), strict=True):
         assert torch.allclose(a, b, atol=1e-5), (a - b).abs().max()
+
+
+def test_mesh_mask_written_by_training_and_applied(setup, tmp_path, capsys):
+    import shutil
+
+    from fite_core.avatar_mesh import (
+        MESH_MASK_FILE,
+        MeshMaskConfig,
+        compact_faces,
+        load_mesh_mask,
+        save_mesh_masks,
+    )
+
+    assert (setup["run"] / MESH_MASK_FILE).exists()
+    assert (setup["run"] / "mesh_mask.toml").exists()
+    run = tmp_path / "run"
+    shutil.copytree(setup["run"], run)
+    full = Avatar.load(run, mesh_mask=False)
+    faces = np.asarray(full.template.mesh_faces)
+    assert np.array_equal(full.mesh_faces, faces)
+    keep = np.random.default_rng(0).random(len(faces)) < 0.7
+    save_mesh_masks(run, [keep], MeshMaskConfig())
+    masked = Avatar.load(run)
+    vi, fk = compact_faces(faces, keep)
+    assert np.array_equal(masked.mesh_vertex_index, vi) and np.array_equal(masked.mesh_faces, fk)
+    assert np.array_equal(vi[fk], faces[keep])  # the same triangles, renumbered
+    poses = np.random.default_rng(8).normal(0, 0.2, (2, 72))
+    transl = np.zeros((2, 3))
+    for av in (full, masked):  # the decoder alone (smoothing sees each mesh's own edges)
+        av.config = dataclasses.replace(av.config, mesh_smooth=0)
+    assert np.allclose(masked.pose_mesh(poses, transl), full.pose_mesh(poses, transl)[:, vi],
+                       atol=1e-5)
+    # smoothing moves only the displacements from plain LBS
+    lbs = masked.pose_mesh_lbs(poses, transl)
+    rough = masked.pose_mesh(poses, transl)
+    masked.config = dataclasses.replace(masked.config, mesh_smooth=10)
+    smooth = masked.pose_mesh(poses, transl)
+    assert np.allclose(smooth - lbs, smooth_vertex_values(rough - lbs, fk, 10), atol=1e-5)
+    # the CLI refits it: loose bounds keep every face, so does a bound nothing meets
+    for bound in ("1.0", "1e-6"):
+        assert main(["avatar", "mesh-mask", str(run), "--subjects", str(setup["subj"]),
+                     "--max-distance", bound, "--json"]) == 0
+        rep = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert rep["subjects"][0]["kept"] == len(faces)
+        assert load_mesh_mask(run, 0, len(faces)).all()
+    assert main(["avatar", "mesh-mask", str(run), "--subjects",
+                 f"{setup['subj']},{setup['subj']}"]) == 2
+
+
+def test_lr_schedule_decays_to_the_floor():
+    from fite_core.avatar_train import LR_FLOOR, lr_factor
+
+    cfg = profile_config("cpu")
+    total = cfg.steps
+    f = [lr_factor(cfg, s, total) for s in range(total + 1)]
+    start = int((1 - cfg.lr_decay) * total)
+    assert all(x == 1.0 for x in f[:start + 1])
+    assert all(a >= b for a, b in zip(f, f[1:], strict=False))
+    assert math.isclose(f[-1], LR_FLOOR)
+    assert all(lr_factor(profile_config("paper"), s, 100) == 1.0 for s in range(101))
+
+
+def test_smooth_vertex_values_keeps_constants_and_flattens_spikes():
+    body = procedural_body(subdivisions=1)
+    tpl = template_from_body(body, 10, seed=0)
+    faces = np.asarray(tpl.mesh_faces)
+    n = len(tpl.mesh_vertices)
+    const = np.full((2, n, 3), 0.25, np.float32)
+    assert np.allclose(smooth_vertex_values(const, faces, 5), const, atol=1e-6)
+    spike = np.zeros((1, n, 1), np.float32)
+    spike[0, 7] = 1.0
+    out = smooth_vertex_values(spike, faces, 3)
+    ring = np.unique(faces[(faces == 7).any(1)])
+    ring = ring[ring != 7]
+    assert out[0, 7, 0] < 0.5 and out.min() >= 0 and (out[0, ring, 0] > 0).all()
+    assert np.array_equal(smooth_vertex_values(spike, faces, 0), spike)

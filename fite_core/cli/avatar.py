@@ -68,6 +68,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     fs.add_argument("--json", action="store_true")
     fs.set_defaults(func=cmd_fit_scan)
 
+    mm = asub.add_parser(
+        "mesh-mask", help="(re)fit which template faces the avatar's mesh keeps",
+        description="Pose the whole template mesh into training frames and keep a face only "
+                    "where, in the median frame, it keeps its area and stays on the scan "
+                    "(drops the closed template's cap across a dress's hem). Writes "
+                    "RUN/mesh_mask.npz and mesh_mask.toml; training does this itself.")
+    mm.add_argument("run", type=Path, help="trained run folder")
+    mm.add_argument("--subjects", required=True,
+                    help="the run's subject folder(s), comma-separated, in the run's order")
+    mm.add_argument("--max-stretch", type=float, default=None,
+                    help="largest median area ratio posed/canonical (default 2)")
+    mm.add_argument("--max-distance", type=float, default=None,
+                    help="largest median distance to the scan, metres (default 0.02)")
+    mm.add_argument("--json", action="store_true")
+    mm.set_defaults(func=cmd_mesh_mask)
+
     pm = asub.add_parser(
         "posmap", help="write one frame's four posmaps as a PNG (for inspection)",
         description="Rasterise the template's four views once and write the posmaps of one "
@@ -143,6 +159,25 @@ def cmd_fit_scan(args: argparse.Namespace) -> int:
         print_json({"run": str(args.out), **rec})
     else:
         print(f"fitted run {args.out}: step {rec.get('step')}, loss {rec.get('loss')}")
+    return 0
+
+
+def cmd_mesh_mask(args: argparse.Namespace) -> int:
+    from fite_core.avatar_mesh import MeshMaskConfig, fit_mesh_masks
+    from fite_core.avatar_train import load_subject_frames
+
+    over = {k: v for k, v in (("max_stretch", args.max_stretch),
+                              ("max_distance", args.max_distance)) if v is not None}
+    cfg = dataclasses.replace(MeshMaskConfig(), **over)
+    masks = fit_mesh_masks(args.run, [load_subject_frames(d, "train")
+                                      for d in _paths(args.subjects)], cfg)
+    rep = {"run": str(args.run), "config": dataclasses.asdict(cfg),
+           "subjects": [{"faces": int(len(m)), "kept": int(m.sum())} for m in masks]}
+    if args.json:
+        print_json(rep)
+    else:
+        for i, m in enumerate(masks):
+            print(f"subject {i}: keeps {int(m.sum())} of {len(m)} template faces")
     return 0
 
 
