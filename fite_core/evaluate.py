@@ -688,12 +688,12 @@ def run_evaluation(subject_dirs: Sequence[str | Path], out_dir: str | Path, conf
     if "FITE-LS" in variants:
         from fite_core.learned_skinning import ls_profile_config
 
-        ls_steps = ls_profile_config(config.profile).steps or _template_config(
-            config.profile).steps
-        notes.append(f"FITE-LS: stage one for {ls_steps} steps, re-searching correspondences "
-                     "under the learned field every step; FITE and FITE-NS: "
-                     f"{_template_config(config.profile).steps} steps with correspondences "
-                     "searched once (about the same wall time)")
+        ls, tcfg = ls_profile_config(config.profile), _template_config(config.profile)
+        notes.append(f"FITE-LS: stage one for {ls.steps or tcfg.steps} steps of "
+                     f"{ls.points_per_frame or tcfg.points_per_frame} points per frame, "
+                     "re-searching correspondences under the learned field every step; "
+                     f"FITE and FITE-NS: {tcfg.steps} steps of {tcfg.points_per_frame} points "
+                     "with correspondences searched once (train_s in results.json)")
     if "LBS" in variants:
         notes.append("LBS: FITE's template points (as many as FITE's avatar uses) posed by "
                      "their skinning weights, no stage two")

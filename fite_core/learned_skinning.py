@@ -72,9 +72,11 @@ class LearnedSkinningConfig:
     ``pretrain_noise`` metres (target: the nearest body vertex's weights).
     Joint training: Adam ``lr`` for the skinning network; for the first
     ``body_weight_fraction`` of the steps a term ``lambda_body`` x the same fit keeps the field
-    near the body (SNARF's early bone-weight loss). ``steps`` > 0 replaces stage one's step
-    count (each step re-searches its correspondences, about 9x the cost of a step with
-    cached ones: the ``cpu`` profile gives FITE-LS the wall time of FITE's stage one).
+    near the body (SNARF's early bone-weight loss). ``steps`` and ``points_per_frame`` > 0
+    replace stage one's: each step re-searches its correspondences under the learned
+    network, so a step of the ``cpu`` profile's size costs about 100x one with cached
+    correspondences on the diffused grid (8.6 s against 0.08 s here); the ``cpu`` profile
+    trains FITE-LS for 450 steps of a quarter of the points.
     """
 
     width: int = 128
@@ -87,6 +89,7 @@ class LearnedSkinningConfig:
     pretrain_noise: float = 0.01
     lr: float = 1e-4
     steps: int = 0
+    points_per_frame: int = 0
     lambda_body: float = 1.0
     body_weight_fraction: float = 0.25
     body_points: int = 1024
@@ -95,7 +98,7 @@ class LearnedSkinningConfig:
 
 LS_PROFILES: dict[str, dict[str, Any]] = {
     "paper": dict(pretrain_steps=2000),
-    "cpu": dict(steps=450),
+    "cpu": dict(steps=450, points_per_frame=500),
     "tiny": dict(width=16, depth=2, pretrain_steps=20, pretrain_points=256, body_points=128),
 }
 
@@ -514,8 +517,10 @@ def train_template_ls(subject_dir: str | Path, run_dir: str | Path, config: Any 
     cfg = dataclasses.replace(config, cache_correspondences=False)
     if ls_config is None and (run / SKINNING_CONFIG_FILE).exists():
         ls_config = load_config(LearnedSkinningConfig, run / SKINNING_CONFIG_FILE)
-    if ls_config is not None and ls_config.steps > 0:
-        cfg = dataclasses.replace(cfg, steps=int(ls_config.steps))
+    if ls_config is not None:
+        over = {k: int(getattr(ls_config, k)) for k in ("steps", "points_per_frame")
+                if getattr(ls_config, k) > 0}
+        cfg = dataclasses.replace(cfg, **over)
     if ls_config is None:
         ls_path = run / SKINNING_CONFIG_FILE
         ls_config = load_config(LearnedSkinningConfig, ls_path) if ls_path.exists() \
