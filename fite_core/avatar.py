@@ -84,7 +84,8 @@ PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
     # the best one-subject avatar in about 30 minutes on 2 CPU cores
     # (posmaps 64x64 with 6 downsamplings, 2000 points, larger learning rates and an earlier
-    # normal-loss switch for the short schedule; about 20 minutes on the loaded 2-core machine)
+    # normal-loss switch and a cosine learning-rate tail for the short schedule; 300 steps take
+    # about 7 minutes on 2 cores)
     "cpu": {"profile": "cpu", "resolution": 64, "unet_depth": 6, "num_points": 2000,
             "scan_points": 3000, "epochs": 0, "steps": 300, "lr_net": 1e-3, "lr_feat": 1e-3,
             "lr_decay": 0.5, "normal_start": 0.3, "checkpoint_every": 20, "log_every": 5},
@@ -175,20 +176,25 @@ class SubjectState:
         return relative_transforms(poses, self.canonical_pose, self.joints, self.parents)
 
 
-def smooth_vertex_values(values: np.ndarray, faces: np.ndarray, passes: int) -> np.ndarray:
-    """``passes`` rounds of ``v <- (v + mean of the mesh neighbours' v) / 2``.
-
-    ``values [T, V, C]`` per frame and vertex, ``faces [F, 3]``; returns the same shape.
-    """
+def smoothing_step(faces: np.ndarray, num_vertices: int) -> Any:
+    """The sparse ``[V, V]`` operator of one smoothing pass, ``v <- (v + mean of the mesh
+    neighbours' v) / 2``, for ``faces [F, 3]``."""
     import scipy.sparse as sp
 
-    t, n, c = values.shape
+    faces = np.asarray(faces, dtype=np.int64)
     i = faces[:, [0, 1, 2, 1, 2, 0]].ravel()
     j = faces[:, [1, 2, 0, 0, 1, 2]].ravel()
+    n = int(num_vertices)
     adj = sp.csr_matrix((np.ones(len(i)), (i, j)), shape=(n, n))
     adj.data[:] = 1.0  # an edge shared by two faces counts once
     deg = np.maximum(np.asarray(adj.sum(1)).ravel(), 1.0)
-    step = 0.5 * (sp.identity(n, format="csr") + sp.diags(1.0 / deg) @ adj)
+    return (0.5 * (sp.identity(n, format="csr") + sp.diags(1.0 / deg) @ adj)).tocsr()
+
+
+def smooth_vertex_values(values: np.ndarray, step: Any, passes: int) -> np.ndarray:
+    """``passes`` applications of :func:`smoothing_step`'s ``step`` to ``values [T, V, C]``
+    (per frame and vertex); returns the same shape and dtype."""
+    t, n, c = values.shape
     flat = values.transpose(1, 0, 2).reshape(n, t * c).astype(np.float64)
     for _ in range(passes):
         flat = step @ flat
@@ -310,6 +316,7 @@ class Avatar:
         self.subject_index = subject
         self.device = device
         self._mesh: tuple[torch.Tensor, ...] | None = None
+        self._smoother: Any = None
         self.mesh_vertex_index, self._mesh_faces = compact_faces(
             np.asarray(states[subject].template.mesh_faces), mesh_keep)
         st = states[subject]
@@ -432,8 +439,10 @@ class Avatar:
                 out.append(o["points"].float().cpu().numpy())
         verts = np.concatenate(out)
         if self.config.mesh_smooth > 0:
+            if self._smoother is None:
+                self._smoother = smoothing_step(self.mesh_faces, len(self.mesh_vertex_index))
             skinned = self.pose_mesh_lbs(poses, transl)
-            verts = skinned + smooth_vertex_values(verts - skinned, self.mesh_faces,
+            verts = skinned + smooth_vertex_values(verts - skinned, self._smoother,
                                                    self.config.mesh_smooth)
         return verts
 

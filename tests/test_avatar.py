@@ -15,6 +15,7 @@ from fite_core.avatar import (
     procedural_body,
     profile_config,
     smooth_vertex_values,
+    smoothing_step,
 )
 from fite_core.avatar_train import fit_scan, train_avatar
 from fite_core.cli import main
@@ -299,7 +300,8 @@ def test_mesh_mask_written_by_training_and_applied(setup, tmp_path, capsys):
     rough = masked.pose_mesh(poses, transl)
     masked.config = dataclasses.replace(masked.config, mesh_smooth=10)
     smooth = masked.pose_mesh(poses, transl)
-    assert np.allclose(smooth - lbs, smooth_vertex_values(rough - lbs, fk, 10), atol=1e-5)
+    step = smoothing_step(fk, len(vi))
+    assert np.allclose(smooth - lbs, smooth_vertex_values(rough - lbs, step, 10), atol=1e-5)
     # the CLI refits it: loose bounds keep every face, so does a bound nothing meets
     for bound in ("1.0", "1e-6"):
         assert main(["avatar", "mesh-mask", str(run), "--subjects", str(setup["subj"]),
@@ -330,11 +332,12 @@ def test_smooth_vertex_values_keeps_constants_and_flattens_spikes():
     faces = np.asarray(tpl.mesh_faces)
     n = len(tpl.mesh_vertices)
     const = np.full((2, n, 3), 0.25, np.float32)
-    assert np.allclose(smooth_vertex_values(const, faces, 5), const, atol=1e-6)
+    step = smoothing_step(faces, n)
+    assert np.allclose(smooth_vertex_values(const, step, 5), const, atol=1e-6)
     spike = np.zeros((1, n, 1), np.float32)
     spike[0, 7] = 1.0
-    out = smooth_vertex_values(spike, faces, 3)
+    out = smooth_vertex_values(spike, step, 3)
     ring = np.unique(faces[(faces == 7).any(1)])
     ring = ring[ring != 7]
     assert out[0, 7, 0] < 0.5 and out.min() >= 0 and (out[0, ring, 0] > 0).all()
-    assert np.array_equal(smooth_vertex_values(spike, faces, 0), spike)
+    assert np.array_equal(smooth_vertex_values(spike, step, 0), spike)
