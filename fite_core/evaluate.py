@@ -693,7 +693,7 @@ def run_evaluation(subject_dirs: Sequence[str | Path], out_dir: str | Path, conf
                      f"{ls.points_per_frame or tcfg.points_per_frame} points per frame, "
                      "re-searching correspondences under the learned field every step; "
                      f"FITE and FITE-NS: {tcfg.steps} steps of {tcfg.points_per_frame} points "
-                     "with correspondences searched once (train_s in results.json)")
+                     "with correspondences searched once (training times: each run's log.jsonl)")
     if "LBS" in variants:
         notes.append("LBS: FITE's template points (as many as FITE's avatar uses) posed by "
                      "their skinning weights, no stage two")
