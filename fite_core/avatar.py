@@ -30,7 +30,7 @@ from fite_core.avatar_nets import GEOM_CHANNELS, AvatarNets
 from fite_core.body import BodyModel
 from fite_core.errors import FiteError
 from fite_core.fileio import load_config
-from fite_core.lbs import relative_transforms, skin_points
+from fite_core.lbs import relative_transforms, rotate, skin_points
 from fite_core.posmap import PosmapConfig, PosmapRenderer
 from fite_core.template import ClothedTemplate
 
@@ -201,12 +201,6 @@ def smooth_vertex_values(values: np.ndarray, step: Any, passes: int) -> np.ndarr
     return flat.reshape(n, t, c).transpose(1, 0, 2).astype(values.dtype)
 
 
-def rotate(rot: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Per-point ``rot [..., 3, 3] @ v [..., 3]`` as an elementwise product (many batched 3x3
-    matmuls are several times slower on CPU)."""
-    return (rot * v[..., None, :]).sum(-1)
-
-
 def decode_points(
     nets: AvatarNets,
     subject: SubjectState,
@@ -317,8 +311,9 @@ class Avatar:
         self.device = device
         self._mesh: tuple[torch.Tensor, ...] | None = None
         self._smoother: Any = None
+        tpl = states[subject].template
         self.mesh_vertex_index, self._mesh_faces = compact_faces(
-            np.asarray(states[subject].template.mesh_faces), mesh_keep)
+            np.asarray(tpl.mesh_faces), mesh_keep, len(tpl.mesh_vertices))
         st = states[subject]
         self._preview_order = torch.as_tensor(
             np.random.default_rng(0).permutation(st.num_points), device=device)

@@ -55,12 +55,6 @@ class MeshMaskConfig:
     min_kept: float = 0.5
 
 
-def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """``[F]`` triangle areas of ``vertices [V,3]``, ``faces [F,3]``."""
-    t = np.asarray(vertices, dtype=np.float64)[faces]
-    return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
-
-
 def face_scan_distance(vertices: np.ndarray, faces: np.ndarray, scan: np.ndarray) -> np.ndarray:
     """``[F]`` largest distance from each face's probe points to the point set ``scan
     [M,3]``."""
@@ -83,7 +77,7 @@ def fit_face_mask(canonical: np.ndarray, faces: np.ndarray, posed: Sequence[np.n
     if len(posed) != len(scans) or not len(posed):
         raise FiteError("one scan per posed frame", field="scans",
                         expected=f"{len(posed)} (>= 1)", found=str(len(scans)))
-    from fite_core.template import face_normals
+    from fite_core.template import face_areas, face_normals
 
     skinned = posed if skinned is None else skinned
     a0 = np.maximum(face_areas(canonical, faces), 1e-12)
@@ -99,16 +93,17 @@ def fit_face_mask(canonical: np.ndarray, faces: np.ndarray, posed: Sequence[np.n
     return keep
 
 
-def compact_faces(faces: np.ndarray, keep: np.ndarray | None
+def compact_faces(faces: np.ndarray, keep: np.ndarray | None, num_vertices: int
                   ) -> tuple[np.ndarray, np.ndarray]:
     """The kept faces renumbered onto the vertices they use.
 
     Returns ``(vertex_index [Vk], faces [Fk,3])``: ``vertex_index`` lists the template mesh
-    vertices used by a kept face (ascending); all vertices and faces when ``keep`` is None.
+    vertices used by a kept face (ascending); all ``num_vertices`` vertices and every face
+    when ``keep`` is None.
     """
     faces = np.asarray(faces, dtype=np.int64)
     if keep is None:
-        return np.arange(int(faces.max()) + 1 if faces.size else 0, dtype=np.int64), faces
+        return np.arange(int(num_vertices), dtype=np.int64), faces
     kept = faces[np.asarray(keep, dtype=bool)]
     vertex_index, inverse = np.unique(kept.reshape(-1), return_inverse=True)
     return vertex_index.astype(np.int64), inverse.reshape(-1, 3).astype(np.int64)
@@ -150,13 +145,15 @@ def fit_mesh_masks(avatar_run: str | Path, frames: Sequence[Any],
     from fite_core.avatar import Avatar
 
     config = config or MeshMaskConfig()
+    first = Avatar.load(avatar_run, device=device, mesh_mask=False)
+    if len(first.subjects) != len(frames):
+        raise FiteError("one subject folder per subject of the run", path=avatar_run,
+                        field="subjects", expected=f"{len(first.subjects)} ({first.subjects})",
+                        found=str(len(frames)))
     masks = []
     for s, data in enumerate(frames):
-        av = Avatar.load(avatar_run, subject=s, device=device, mesh_mask=False)
-        if len(av.subjects) != len(frames):
-            raise FiteError("one subject folder per subject of the run", path=avatar_run,
-                            field="subjects", expected=f"{len(av.subjects)} ({av.subjects})",
-                            found=str(len(frames)))
+        av = first if s == 0 else Avatar.load(avatar_run, subject=s, device=device,
+                                              mesh_mask=False)
         count = min(max(1, config.frames), data.num_frames)
         pick = np.unique(np.linspace(0, data.num_frames - 1, count).round().astype(int))
         posed = av.pose_mesh(data.poses[pick], data.transl[pick])

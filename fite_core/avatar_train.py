@@ -221,6 +221,7 @@ class Trainer:
         else:
             for p in self.nets.parameters():
                 p.requires_grad_(False)
+        self.base_lrs = [float(g["lr"]) for g in groups]  # what lr_factor scales each step
         self.optim = torch.optim.Adam(groups)
 
     def state_dict(self) -> dict[str, Any]:
@@ -268,8 +269,7 @@ class Trainer:
             raise FiteError("training diverged (non-finite loss)", path=self.run_dir,
                             field="loss", found=str(loss.item()), expected="a finite loss")
         factor = lr_factor(cfg, self.step, total)
-        bases = ([cfg.lr_net] if self.train_networks else []) + [cfg.lr_feat]
-        for group, base in zip(self.optim.param_groups, bases, strict=True):
+        for group, base in zip(self.optim.param_groups, self.base_lrs, strict=True):
             group["lr"] = base * factor
         self.optim.zero_grad(set_to_none=True)
         loss.backward()

@@ -127,6 +127,12 @@ def blend_transforms(weights: torch.Tensor, transforms: torch.Tensor) -> torch.T
     return torch.einsum("bnj,bjxy->bnxy", weights.to(transforms.dtype), transforms)
 
 
+def rotate(rot: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Per-point ``rot [..., 3, 3] @ v [..., 3]`` as an elementwise product (many batched 3x3
+    matmuls are several times slower on CPU)."""
+    return (rot * v[..., None, :]).sum(-1)
+
+
 def skin_points(
     points: torch.Tensor,
     weights: torch.Tensor,
@@ -155,7 +161,7 @@ def skin_points(
         if transl is not None:
             pts = pts - transl.to(pts.dtype)[:, None]
         return torch.linalg.solve(rot, (pts - trn)[..., None])[..., 0]
-    out = (rot @ pts[..., None])[..., 0] + trn
+    out = rotate(rot, pts) + trn
     if transl is not None:
         out = out + transl.to(out.dtype)[:, None]
     return out

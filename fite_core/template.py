@@ -118,7 +118,7 @@ def sample_mesh_surface(
     """
     rng = np.random.default_rng(seed)
     tri = vertices[faces].astype(np.float64)
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = face_areas(vertices, faces)
     if area.sum() <= 0:
         raise FiteError("mesh has zero area", field="faces")
     fidx = rng.choice(len(faces), size=n, p=area / area.sum())
@@ -127,6 +127,12 @@ def sample_mesh_surface(
     bary = np.stack([1 - s, s * (1 - r2), s * r2], 1)
     pts = (tri[fidx] * bary[:, :, None]).sum(1)
     return pts.astype(np.float32), fidx, bary.astype(np.float32)
+
+
+def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``[F]`` triangle areas (float64) of ``vertices [V,3]``, ``faces [F,3]``."""
+    tri = np.asarray(vertices, dtype=np.float64)[faces]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -286,7 +286,7 @@ def test_mesh_mask_written_by_training_and_applied(setup, tmp_path, capsys):
     keep = np.random.default_rng(0).random(len(faces)) < 0.7
     save_mesh_masks(run, [keep], MeshMaskConfig())
     masked = Avatar.load(run)
-    vi, fk = compact_faces(faces, keep)
+    vi, fk = compact_faces(faces, keep, len(full.template.mesh_vertices))
     assert np.array_equal(masked.mesh_vertex_index, vi) and np.array_equal(masked.mesh_faces, fk)
     assert np.array_equal(vi[fk], faces[keep])  # the same triangles, renumbered
     poses = np.random.default_rng(8).normal(0, 0.2, (2, 72))

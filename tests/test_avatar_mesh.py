@@ -57,10 +57,10 @@ def test_compact_faces_renumbers_the_kept_triangles():
     v, f = grid(4)
     keep = np.zeros(len(f), bool)
     keep[[0, 5, 7]] = True
-    vi, fk = compact_faces(f, keep)
+    vi, fk = compact_faces(f, keep, len(v))
     assert np.array_equal(vi[fk], f[keep]) and np.all(np.diff(vi) > 0)
     assert set(vi.tolist()) == set(f[keep].ravel().tolist())
-    vi, fk = compact_faces(f, None)
+    vi, fk = compact_faces(f, None, len(v))
     assert np.array_equal(fk, f) and len(vi) == len(v)
 
 

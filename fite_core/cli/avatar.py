@@ -68,19 +68,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     fs.add_argument("--json", action="store_true")
     fs.set_defaults(func=cmd_fit_scan)
 
+    from fite_core.avatar_mesh import MeshMaskConfig
+
+    mask_defaults = MeshMaskConfig()
     mm = asub.add_parser(
         "mesh-mask", help="(re)fit which template faces the avatar's mesh keeps",
         description="Pose the whole template mesh into training frames and keep a face only "
-                    "where, in the median frame, it keeps its area and stays on the scan "
-                    "(drops the closed template's cap across a dress's hem). Writes "
-                    "RUN/mesh_mask.npz and mesh_mask.toml; training does this itself.")
+                    "where, in the median frame, it keeps its area, stays on the scan and "
+                    "does not fold against plain LBS (drops the closed template's cap across "
+                    "a dress's hem). Writes RUN/mesh_mask.npz and mesh_mask.toml; training "
+                    "does this itself.")
     mm.add_argument("run", type=Path, help="trained run folder")
     mm.add_argument("--subjects", required=True,
                     help="the run's subject folder(s), comma-separated, in the run's order")
     mm.add_argument("--max-stretch", type=float, default=None,
-                    help="largest median area ratio posed/canonical (default 2)")
+                    help="largest median area ratio posed/canonical (default "
+                         f"{mask_defaults.max_stretch:g})")
     mm.add_argument("--max-distance", type=float, default=None,
-                    help="largest median distance to the scan, metres (default 0.02)")
+                    help="largest median distance to the scan, metres (default "
+                         f"{mask_defaults.max_distance:g})")
     mm.add_argument("--json", action="store_true")
     mm.set_defaults(func=cmd_mesh_mask)
 
