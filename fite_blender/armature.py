@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from fite_core.body import BodyModel
+from fite_core.body.model import BodyModel
 from fite_core.errors import FiteError
 
 #: Euler rotation (XYZ, radians) of the armature object: body Y-up -> Blender Z-up.
@@ -237,7 +237,7 @@ def _build_skinned_mesh(body: BodyModel, name: str, arm_obj: Any) -> Any:
 
 def _joint_bone_names(arm_obj: Any, joint_names: tuple[str, ...] | None = None) -> list[str]:
     """Bone name for each of the 24 SMPL joints (exact names, or SMPL add-on spellings)."""
-    from fite_core.body import SMPL_JOINT_NAMES
+    from fite_core.body.model import SMPL_JOINT_NAMES
 
     wanted = joint_names or SMPL_JOINT_NAMES
     bones = arm_obj.data.bones

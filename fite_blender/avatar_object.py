@@ -129,7 +129,7 @@ def _entry_bytes(entry: tuple) -> int:
 
 def load_avatar(run_dir: str | Path) -> Any:
     """``fite_core.avatar.Avatar.load(run_dir)`` (imported here: torch is optional)."""
-    from fite_core.avatar import Avatar
+    from fite_core.avatar.model import Avatar
 
     return Avatar.load(run_dir)
 

@@ -32,7 +32,7 @@ from .avatar_object import (
 def write_pc2(path: str | Path, frames: np.ndarray, start: float = 0.0,
               sample_rate: float = 1.0) -> str:
     """Write a PC2 point cache ``[T, N, 3]``; returns which writer was used."""
-    from fite_core.pointcache import write_pc2 as core_write
+    from fite_core.geometry.pointcache import write_pc2 as core_write
 
     core_write(path, frames, start=start, sample_rate=sample_rate)
     return "fite_core.pointcache"
@@ -40,7 +40,7 @@ def write_pc2(path: str | Path, frames: np.ndarray, start: float = 0.0,
 
 def write_ply_points(path: str | Path, points: np.ndarray, normals: np.ndarray | None) -> None:
     """A binary PLY of points ``[N,3]`` (+ normals)."""
-    from fite_core.plyio import write_ply
+    from fite_core.geometry.ply import write_ply
 
     write_ply(path, points, normals=normals)
 

@@ -70,9 +70,9 @@ def export_avatar(run_dir: Path, subject_dir: Path, out_dir: Path, recipe: DemoR
     ground truth (subsampled, float16) into ``out_dir``, atomically replacing it."""
     import torch
 
-    from fite_core.avatar_mesh import MESH_MASK_CONFIG_FILE, MESH_MASK_FILE
-    from fite_core.scans import open_subject
-    from fite_core.template import ClothedTemplate
+    from fite_core.avatar.mesh_mask import MESH_MASK_CONFIG_FILE, MESH_MASK_FILE
+    from fite_core.data.subject import open_subject
+    from fite_core.template.package import ClothedTemplate
 
     tmp = out_dir.with_name(out_dir.name + ".tmp")
     if tmp.exists():
@@ -201,7 +201,7 @@ class Holdout:
 def score(avatar: Any, holdout: Holdout) -> dict[str, Any]:
     """Point d_cham (x1e5) and S_cos of the avatar and of the LBS-posed template alone,
     averaged over the held-out frames."""
-    from fite_core.metrics import point_metrics
+    from fite_core.eval.metrics import point_metrics
 
     pts, nrm = avatar.pose(holdout.poses, holdout.transl)
     lbs_pts, lbs_nrm = avatar.pose_template(holdout.poses, holdout.transl)
@@ -265,10 +265,11 @@ def run_demo(avatar_dir: Path, out_dir: Path, strip_frames: int = 4, samples: in
     from fite_blender import batch, operators
     from fite_blender.avatar_object import avatar_objects
     from fite_blender.bake import BakeJob, BakeSettings
-    from fite_core.avatar import Avatar
-    from fite_core.body import load_body
-    from fite_core.cli.common import progress
-    from fite_core.motion import PoseSequence, save_amass_npz
+    from fite_core.avatar.model import Avatar
+    from fite_core.body.files import load_body
+    from fite_core.motion.files import save_amass_npz
+    from fite_core.motion.sequence import PoseSequence
+    from fite_core.progress import progress
 
     t_start = time.perf_counter()
     avatar_dir, out_dir = Path(avatar_dir), Path(out_dir).resolve()

@@ -155,7 +155,7 @@ def build_extension(out_dir: str | Path, root: str | Path | None = None) -> Path
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
-    from fite_core.cli.common import print_json
+    from fite_core.cli.output import print_json
 
     path = build_extension(args.out, args.root)
     with zipfile.ZipFile(path) as zf:

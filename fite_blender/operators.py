@@ -149,9 +149,9 @@ def import_motion(context: Any, path: str | Path, body_spec: str = "open", frame
     ``fps_mode``: ``SCENE_FROM_MOTION`` sets the scene fps to the motion's; ``RESAMPLE``
     resamples the motion to the scene's fps. The scene frame range is set to the motion.
     """
-    from fite_core.body import load_body
-    from fite_core.lbs import pose_body
-    from fite_core.motion import load_motion
+    from fite_core.body.files import load_body
+    from fite_core.body.lbs import pose_body
+    from fite_core.motion.files import load_motion
 
     from .armature import build_body_rig, keyframe_sequence
 
@@ -580,7 +580,7 @@ def _template_source(context: Any) -> tuple[Any, Any]:
         return live.avatar.template, live.avatar
     path = _settings(context).template_path
     if path:
-        from fite_core.template import ClothedTemplate
+        from fite_core.template.package import ClothedTemplate
 
         return ClothedTemplate.load(bpy.path.abspath(path)), None
     raise ValueError("select a FITE avatar object or set a template file")
@@ -692,7 +692,7 @@ class FITE_OT_field_slice(_Reporting, bpy.types.Operator):
 
     def _run(self, context):
         _require(["torch", "fite_core"])
-        from fite_core.skinning import SkinningField
+        from fite_core.skinning.diffused import SkinningField
 
         s = _settings(context)
         if not s.field_path:

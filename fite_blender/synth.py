@@ -27,13 +27,17 @@ import numpy as np
 import torch
 
 from fite_blender.synth_cli import CONFIG_FILE, GARMENT_FILE, SPLITS_FILE, TIMING_FILE
-from fite_core.body import BodyModel, load_body
+from fite_core.body.files import load_body
+from fite_core.body.lbs import canonical_pose, joint_transforms, pose_body, skin_points
+from fite_core.body.model import BodyModel
+from fite_core.data.garments import Garment, GarmentConfig, make_garment
+from fite_core.data.occupancy import outer_surface_samples
+from fite_core.data.subject import ScanFrame, SubjectInfo, write_frame
 from fite_core.errors import FiteError
 from fite_core.fileio import save_config, save_npz_atomic, to_toml, write_text_atomic
-from fite_core.garments import Garment, GarmentConfig, make_garment
-from fite_core.lbs import canonical_pose, joint_transforms, pose_body, skin_points
-from fite_core.motion import PoseSequence, load_motion, procedural_motion, warmup
-from fite_core.scans import ScanFrame, SubjectInfo, outer_surface_samples, write_frame
+from fite_core.motion.builtin import procedural_motion
+from fite_core.motion.files import load_motion
+from fite_core.motion.sequence import PoseSequence, warmup
 
 
 @dataclasses.dataclass
@@ -174,7 +178,7 @@ def _fallback_keyframes(arm: bpy.types.Object, poses: np.ndarray, transl: np.nda
     arm.animation_data_clear()
     quats = _aa_to_quat(poses.reshape(len(poses), 24, 3).astype(np.float64))
     names = [pb.name for pb in arm.pose.bones]
-    from fite_core.body import SMPL_JOINT_NAMES
+    from fite_core.body.model import SMPL_JOINT_NAMES
 
     order = [SMPL_JOINT_NAMES.index(n) for n in names]
     loc = body_to_blender(transl.astype(np.float64))
@@ -247,7 +251,7 @@ def _garment_object(garment: Garment, body_mesh: bpy.types.Object, arm: bpy.type
     obj.parent = body_mesh.parent
     obj.matrix_parent_inverse = body_mesh.matrix_parent_inverse.copy()
     obj.matrix_basis = body_mesh.matrix_basis.copy()
-    from fite_core.body import SMPL_JOINT_NAMES
+    from fite_core.body.model import SMPL_JOINT_NAMES
 
     _add_weight_groups(obj, garment.weights, SMPL_JOINT_NAMES)
     pin = obj.vertex_groups.new(name="pin")
@@ -405,7 +409,7 @@ def generate_subject(out: str | Path, cfg: SynthConfig, progress: Callable | Non
     info = SubjectInfo(name=out.name, body=body_spec, outfit=cfg.outfit, fps=cfg.fps,
                        notes=f"fite synth: Blender {bpy.app.version_string} cloth, "
                              f"motions {','.join(names)}, held out {','.join(sorted(holdout))}")
-    from fite_core.scans import write_subject_info
+    from fite_core.data.subject import write_subject_info
 
     write_subject_info(out, info)
     save_config(cfg, out / CONFIG_FILE)
@@ -511,8 +515,8 @@ def render_preview(root: str | Path, frames: list[int], out_png: str | Path,
     PNG: body grey, garment coloured, Cycles on the CPU."""
     from PIL import Image
 
+    from fite_core.data.subject import open_subject
     from fite_core.fileio import load_npz
-    from fite_core.scans import open_subject
 
     root = Path(root)
     subj = open_subject(root)

@@ -77,7 +77,8 @@ def _generate(args: argparse.Namespace) -> int:
     if not args.out:
         raise FiteError("no output folder", field="--out", expected="a subject folder")
     from fite_blender.synth import generate_subject, synth_config
-    from fite_core.cli.common import print_json, progress
+    from fite_core.cli.output import print_json
+    from fite_core.progress import progress
 
     kw = dict(motions=_names(args.motions), motion_file=args.motion_file,
               frames=args.frames, fps=args.fps, points=args.points, seed=args.seed,
@@ -105,7 +106,7 @@ def _generate(args: argparse.Namespace) -> int:
 
 def _preview(args: argparse.Namespace) -> int:
     from fite_blender.synth import render_preview
-    from fite_core.cli.common import print_json
+    from fite_core.cli.output import print_json
 
     try:
         frames = [int(x) for x in _names(args.preview_frames)]
@@ -139,9 +140,10 @@ def subject_stats(root: str | Path) -> dict:
     import igl
     import torch
 
+    from fite_core.body.lbs import canonical_pose, relative_transforms, skin_points
+    from fite_core.data.subject import open_subject
     from fite_core.fileio import load_npz, read_toml
-    from fite_core.lbs import canonical_pose, relative_transforms, skin_points
-    from fite_core.scans import open_subject, winding_numbers
+    from fite_core.geometry.mesh import winding_numbers
 
     root = Path(root)
     subj = open_subject(root)
@@ -217,7 +219,7 @@ def subject_stats(root: str | Path) -> dict:
 
 
 def _stats(args: argparse.Namespace) -> int:
-    from fite_core.cli.common import print_json
+    from fite_core.cli.output import print_json
 
     st = subject_stats(args.subject)
     if args.json:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import json
 import os
 import tempfile
 import tomllib
@@ -56,6 +55,20 @@ def save_npz_atomic(path: str | Path, compressed: bool = True, **arrays: Any) ->
     buf = io.BytesIO()
     (np.savez_compressed if compressed else np.savez)(buf, **arrays)
     write_bytes_atomic(path, buf.getvalue())
+
+
+def require_zip(path: Path) -> None:
+    """A :class:`FiteError` unless ``path`` exists and starts like a zip archive (an ``.npz``);
+    catches text or other files renamed ``.npz`` before numpy guesses at them."""
+    if not path.exists():
+        raise FiteError("file not found", path=path)
+    with open(path, "rb") as fh:
+        head = fh.read(8)
+    if head[:4] not in (b"PK\x03\x04", b"PK\x05\x06"):
+        what = "an empty file" if not head else (
+            "a single .npy array" if head.startswith(b"\x93NUMPY") else f"bytes {head!r}")
+        raise FiteError("not an .npz archive", path=path, expected="a numpy .npz (zip) file",
+                        found=what)
 
 
 def load_npz(path: str | Path) -> dict[str, np.ndarray]:
@@ -121,22 +134,6 @@ def require_array(
                         found=f"{bad} NaN/inf")
     return arr
 
-
-def read_log_upto(path: str | Path, step: int) -> list[str]:
-    """The lines of a run's ``log.jsonl`` logged at or before ``step`` (what a run resumed
-    from that step's checkpoint keeps); event lines and unreadable lines are dropped."""
-    path = Path(path)
-    if not path.exists():
-        return []
-    keep = []
-    for line in path.read_text("utf-8").splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if "step" in rec and "event" not in rec and int(rec["step"]) <= step:
-            keep.append(line)
-    return keep
 
 
 # ---------------------------------------------------------------- TOML configs

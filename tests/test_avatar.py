@@ -5,27 +5,28 @@ import math
 import numpy as np
 import pytest
 import torch
+from tests.helpers import procedural_body
 
-from fite_core.avatar import (
-    Avatar,
-    SubjectState,
-    decode_points,
-    lbs_template,
-    make_nets,
-    procedural_body,
-    profile_config,
+from fite_core.avatar.config import profile_config
+from fite_core.avatar.decode import SubjectState, decode_points, lbs_template
+from fite_core.avatar.fit_scan import fit_scan
+from fite_core.avatar.model import Avatar
+from fite_core.avatar.networks import make_nets
+from fite_core.avatar.posmap import PosmapConfig
+from fite_core.avatar.train import train_avatar
+from fite_core.body.lbs import pose_body, relative_transforms, skin_points
+from fite_core.cli import main
+from fite_core.data.subject import ScanFrame, SubjectInfo, write_frame, write_subject_info
+from fite_core.errors import FiteError
+from fite_core.geometry.mesh import (
+    face_normals,
+    sample_mesh_surface,
     smooth_vertex_values,
     smoothing_step,
 )
-from fite_core.avatar_train import fit_scan, train_avatar
-from fite_core.cli import main
-from fite_core.errors import FiteError
-from fite_core.lbs import pose_body, relative_transforms, skin_points
-from fite_core.plyio import read_ply, write_ply
-from fite_core.pointcache import read_pc2, write_pc2
-from fite_core.posmap import PosmapConfig
-from fite_core.scans import ScanFrame, SubjectInfo, write_frame, write_subject_info
-from fite_core.template import face_normals, sample_mesh_surface, template_from_body
+from fite_core.geometry.ply import read_ply, write_ply
+from fite_core.geometry.pointcache import read_pc2, write_pc2
+from fite_core.template.package import template_from_body
 
 
 def make_subject(root, body, frames=(4, 2), seed=0, offset=0.01):
@@ -145,7 +146,7 @@ def test_output_point_formula(setup):
     """With zero residuals and corrections the output is the LBS-posed template; residuals
     are rotated by the per-point LBS rotation; transl is added; the root rotates rigidly."""
     tpl_path = setup["tpl"]
-    from fite_core.template import ClothedTemplate
+    from fite_core.template.package import ClothedTemplate
 
     tpl = ClothedTemplate.load(tpl_path)
     cfg = setup["cfg"]
@@ -234,7 +235,7 @@ def test_cli_animate_eval_bench(setup, tmp_path, capsys):
     assert rep["frames"] == 2 and rep["fite"]["d_cham"] > 0 and 0 <= rep["fite"]["s_cos"] <= 1
     assert rep["mesh"]["d_cham"] > 0 and 0 <= rep["mesh"]["s_cos"] <= 1
     assert rc == 0
-    from fite_core.avatar import bench_avatar
+    from fite_core.bench.avatar import bench_avatar
 
     rows = bench_avatar(("tiny",), (200,), frames=1, reps=1)
     assert rows[0]["points"] == 200 and rows[0]["decoder_fraction_of_matmul"] > 0
@@ -268,13 +269,13 @@ def test_inference_fast_path_matches_module_path():
 def test_mesh_mask_written_by_training_and_applied(setup, tmp_path, capsys):
     import shutil
 
-    from fite_core.avatar_mesh import (
+    from fite_core.avatar.mesh_mask import (
         MESH_MASK_FILE,
         MeshMaskConfig,
-        compact_faces,
         load_mesh_mask,
         save_mesh_masks,
     )
+    from fite_core.geometry.mesh import compact_faces
 
     assert (setup["run"] / MESH_MASK_FILE).exists()
     assert (setup["run"] / "mesh_mask.toml").exists()
@@ -314,7 +315,7 @@ def test_mesh_mask_written_by_training_and_applied(setup, tmp_path, capsys):
 
 
 def test_lr_schedule_decays_to_the_floor():
-    from fite_core.avatar_train import LR_FLOOR, lr_factor
+    from fite_core.avatar.losses import LR_FLOOR, lr_factor
 
     cfg = profile_config("cpu")
     total = cfg.steps

@@ -1,17 +1,16 @@
 import numpy as np
 import pytest
 
-from fite_core.avatar_mesh import (
+from fite_core.avatar.mesh_mask import (
     MeshMaskConfig,
-    compact_faces,
     fit_face_mask,
     load_mesh_mask,
-    mesh_point_metrics,
     save_mesh_masks,
 )
 from fite_core.errors import FiteError
+from fite_core.eval.metrics import mesh_point_metrics
 from fite_core.fileio import save_npz_atomic
-from fite_core.template import face_normals
+from fite_core.geometry.mesh import compact_faces, face_normals
 
 
 def grid(n=6, h=0.01):

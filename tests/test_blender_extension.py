@@ -30,11 +30,11 @@ def make_tiny_run(root: Path) -> Path:
     """An untrained tiny-profile stage-two run, built through fite_core.avatar_train."""
     import torch
 
-    from fite_core.avatar import profile_config
-    from fite_core.avatar_train import Trainer, save_checkpoint
-    from fite_core.body import load_body
+    from fite_core.avatar.config import profile_config
+    from fite_core.avatar.train import Trainer, save_checkpoint
+    from fite_core.body.files import load_body
     from fite_core.fileio import save_config
-    from fite_core.template import template_from_body
+    from fite_core.template.package import template_from_body
 
     run = root / "run"
     (run / "templates").mkdir(parents=True)
@@ -69,8 +69,9 @@ def _set_user_resources(value: str | None) -> None:
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
     from fite_blender.extension_cli import build_extension
-    from fite_core.body import load_body
-    from fite_core.motion import procedural_motion, save_amass_npz
+    from fite_core.body.files import load_body
+    from fite_core.motion.builtin import procedural_motion
+    from fite_core.motion.files import save_amass_npz
 
     tmp = tmp_path_factory.mktemp("blext")
     old = os.environ.get("BLENDER_USER_RESOURCES")
@@ -112,7 +113,7 @@ def test_zip_layout(env):
     assert 'wheels = ["./wheels/fite_core-0.1.0-py3-none-any.whl"]' in manifest
     with zipfile.ZipFile(env["zip"]) as zf, zipfile.ZipFile(zf.open(wheels[0])) as whl:
         inner = set(whl.namelist())
-    assert "fite_core/lbs.py" in inner and "fite_core/assets/open_body.npz" in inner
+    assert "fite_core/body/lbs.py" in inner and "fite_core/assets/open_body.npz" in inner
     assert "fite_core-0.1.0.dist-info/RECORD" in inner
 
 
@@ -123,7 +124,7 @@ def test_installed_enabled_with_dependencies(env):
     assert (ext_dir / "blender_manifest.toml").exists()
     assert Path(ext().__file__).parent == ext_dir
     site = Path(bpy.utils.user_resource("EXTENSIONS")) / ".local" / "lib"
-    assert list(site.glob("python3.*/site-packages/fite_core/lbs.py")), "wheel not unpacked"
+    assert list(site.glob("python3.*/site-packages/fite_core/body/lbs.py")), "wheel not unpacked"
     status = {d.module: d for d in sys.modules[PKG + ".preferences"].dependency_status()}
     assert set(status) >= {"torch", "numpy", "scipy", "trimesh", "fite_core"}
     assert all(d.found and d.version for d in status.values()), status
@@ -164,11 +165,11 @@ def test_import_amass_motion(env):
 
 
 def _expected(env, frame, mode="POINTS"):
-    from fite_core.avatar import Avatar
+    from fite_core.avatar.model import Avatar
 
     seq_y = env.setdefault("seq_y", None)
     if seq_y is None:
-        from fite_core.motion import load_motion
+        from fite_core.motion.files import load_motion
 
         seq_y = load_motion(env["motion"]).to_y_up(env["body"].joints[0])
         env["seq_y"] = seq_y
@@ -226,7 +227,7 @@ def test_mesh_mode_matches_pose_mesh(env):
 
 
 def test_bake_pc2(env):
-    from fite_core.pointcache import read_pc2
+    from fite_core.geometry.pointcache import read_pc2
 
     bake_dir = env["tmp"] / "bake"
     res = bpy.ops.fite.bake(object=env["avatar_obj"], directory=str(bake_dir), frame_start=2,

@@ -8,11 +8,13 @@ import sys
 import numpy as np
 import pytest
 
-from fite_core.body import SMPL_PARENTS, BodyModel, open_body_path
+from fite_core.body.files import open_body_path
+from fite_core.body.lbs import canonical_pose, pose_body
+from fite_core.body.model import SMPL_PARENTS, BodyModel
 from fite_core.cli import main
-from fite_core.lbs import canonical_pose, pose_body
-from fite_core.motion import PoseSequence, load_motion, save_amass_npz
-from fite_core.plyio import read_ply
+from fite_core.geometry.ply import read_ply
+from fite_core.motion.files import load_motion, save_amass_npz
+from fite_core.motion.sequence import PoseSequence
 
 
 def toy_body(n: int = 60) -> BodyModel:
@@ -107,8 +109,8 @@ def test_motion_info_and_save(capsys, tmp_path):
     assert saved["frames"] == 20
     amass = run_json(capsys, ["motion", "info", str(out), "--json"])
     assert (amass["frames"], amass["up_axis"], amass["source_format"]) == (20, "z", "amass")
-    from fite_core.body import load_body
-    from fite_core.motion import axis_angle_to_quat
+    from fite_core.body.files import load_body
+    from fite_core.geometry.rotations import axis_angle_to_quat
 
     back = load_motion(out).to_y_up(load_body("open").joints[0])
     want = load_motion("squat:20")

@@ -47,10 +47,10 @@ print("RESULT" + json.dumps(out))
 
 def _tiny_subject(root: Path, body, frames: int = 4) -> Path:
     """A subject folder whose 'scans' are the posed open body (enough for export)."""
-    from fite_core.lbs import pose_body
-    from fite_core.motion import procedural_motion
-    from fite_core.scans import ScanFrame, SubjectInfo, write_frame, write_subject_info
-    from fite_core.template import face_normals, sample_mesh_surface
+    from fite_core.body.lbs import pose_body
+    from fite_core.data.subject import ScanFrame, SubjectInfo, write_frame, write_subject_info
+    from fite_core.geometry.mesh import face_normals, sample_mesh_surface
+    from fite_core.motion.builtin import procedural_motion
 
     subj = root / "subject"
     (subj / "test").mkdir(parents=True)
@@ -71,10 +71,10 @@ def _tiny_subject(root: Path, body, frames: int = 4) -> Path:
 
 
 def test_demo_end_to_end_and_blend_plays_without_fite_core(tmp_path):
-    from test_blender_extension import make_tiny_run
+    from tests.test_blender_extension import make_tiny_run
 
     from fite_blender.demo import HOLDOUT_FILE, DemoRecipe, export_avatar, run_demo
-    from fite_core.body import load_body
+    from fite_core.body.files import load_body
 
     body = load_body("open")
     run = make_tiny_run(tmp_path)
@@ -83,7 +83,7 @@ def test_demo_end_to_end_and_blend_plays_without_fite_core(tmp_path):
     export_avatar(run, subject, avatar_dir, DemoRecipe(holdout="twist", holdout_points=300))
     assert (avatar_dir / HOLDOUT_FILE).exists() and (avatar_dir / "recipe.toml").exists()
     assert not (avatar_dir.with_name("avatar.tmp")).exists()
-    from fite_core.avatar import Avatar
+    from fite_core.avatar.model import Avatar
 
     exported, original = Avatar.load(avatar_dir), Avatar.load(run)
     assert exported.template.num_points == exported.num_points == original.num_points

@@ -6,15 +6,10 @@ import math
 import numpy as np
 import pytest
 
+from fite_core.data.splits import frame_kinds
 from fite_core.errors import FiteError
-from fite_core.evaluate import (
-    VARIANTS,
-    frame_kinds,
-    lbs_pose_points,
-    parse_variants,
-    results_tables,
-    write_report,
-)
+from fite_core.eval.report import results_tables, write_report
+from fite_core.eval.variants import VARIANTS, lbs_pose_points, parse_variants
 from fite_core.fileio import to_toml, write_text_atomic
 
 
@@ -32,7 +27,7 @@ def rows_fixture():
 
 
 def test_results_tables_shape():
-    md = results_tables(rows_fixture())
+    md = results_tables(rows_fixture(), order=VARIANTS)
     lines = md.splitlines()
     heads = [i for i, line in enumerate(lines) if line.startswith("| Method")]
     assert len(heads) == 3  # interpolation, extrapolation, uniformity
@@ -119,9 +114,9 @@ def test_lbs_pose_points_matches_body_posing():
 
     import torch
 
-    from fite_core.avatar import procedural_body
-    from fite_core.lbs import pose_body
-    from fite_core.template import template_from_body
+    from fite_core.body.lbs import pose_body
+    from fite_core.template.package import template_from_body
+    from tests.helpers import procedural_body
 
     body = procedural_body(subdivisions=1)
     # one-hot weights: posing the canonical body equals posing the rest body exactly
@@ -141,10 +136,10 @@ def test_lbs_pose_points_matches_body_posing():
 
 def make_subject(root):
     """A tiny synthetic subject: the procedural body posed, with noise, as the 'scans'."""
-    from fite_core.avatar import procedural_body
-    from fite_core.lbs import pose_body
-    from fite_core.scans import ScanFrame, SubjectInfo, write_frame, write_subject_info
-    from fite_core.template import face_normals, sample_mesh_surface
+    from fite_core.body.lbs import pose_body
+    from fite_core.data.subject import ScanFrame, SubjectInfo, write_frame, write_subject_info
+    from fite_core.geometry.mesh import face_normals, sample_mesh_surface
+    from tests.helpers import procedural_body
 
     body = procedural_body(subdivisions=1)
     body.save_npz(root / "body.npz")
@@ -201,9 +196,10 @@ def test_fite_eval_tiny_end_to_end(tmp_path, capsys):
 
 
 def test_pop_ppe_template_is_the_body(tmp_path):
-    from fite_core.evaluate import EvalConfig, prepare_template, variant_run
-    from fite_core.scans import open_subject
-    from fite_core.template import ClothedTemplate, body_in_canonical_pose
+    from fite_core.body.lbs import body_in_canonical_pose
+    from fite_core.data.subject import open_subject
+    from fite_core.eval.variants import EvalConfig, prepare_template, variant_run
+    from fite_core.template.package import ClothedTemplate
 
     subj = tmp_path / "toy"
     make_subject(subj)
@@ -218,7 +214,7 @@ def test_pop_ppe_template_is_the_body(tmp_path):
 
 
 def test_report_folder_refuses_other_profile(tmp_path):
-    from fite_core.evaluate import EvalConfig, check_report_config
+    from fite_core.eval.variants import EvalConfig, check_report_config
     from fite_core.fileio import save_config
 
     save_config(EvalConfig(profile="tiny"), tmp_path / "eval.toml")

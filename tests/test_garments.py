@@ -2,18 +2,12 @@
 
 import numpy as np
 import pytest
+from tests.helpers import stand_in_body
 
+from fite_core.body.lbs import body_in_canonical_pose, canonical_joints
+from fite_core.data.garments import OUTFITS, GarmentConfig, clip_mesh, make_garment
 from fite_core.errors import FiteError
-from fite_core.garments import (
-    OUTFITS,
-    GarmentConfig,
-    boundary_vertices,
-    canonical_body,
-    clip_mesh,
-    make_garment,
-    stand_in_body,
-)
-from fite_core.scans import winding_numbers
+from fite_core.geometry.mesh import boundary_vertices, winding_numbers
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +24,7 @@ def _edge_face_counts(faces: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("outfit", OUTFITS)
 def test_garment_encloses_body_without_intersecting(body, outfit):
     g = make_garment(body, GarmentConfig(outfit=outfit, resolution=0.05))
-    cv, joints = canonical_body(body)
+    cv, joints = body_in_canonical_pose(body), canonical_joints(body)
     assert g.vertices.dtype == np.float32 and g.faces.dtype == np.int64
     assert g.weights.shape == (g.num_vertices, 24)
     assert np.allclose(g.weights.sum(1), 1.0, atol=1e-4)
@@ -59,7 +53,7 @@ def test_garment_encloses_body_without_intersecting(body, outfit):
 
 def test_dress_is_long_and_flared(body):
     g = make_garment(body, GarmentConfig(outfit="dress", resolution=0.04))
-    _, joints = canonical_body(body)
+    joints = canonical_joints(body)
     knee_y = joints[[4, 5], 1].mean()
     assert g.vertices[:, 1].min() < knee_y - 0.02  # below the knee
     # fitted (pinned) through the hips, free below them down to the hem
@@ -74,7 +68,7 @@ def test_dress_is_long_and_flared(body):
 
 
 def test_stand_in_body_is_closed_and_outward(body):
-    cv, joints = canonical_body(body)
+    cv, joints = body_in_canonical_pose(body), canonical_joints(body)
     assert _edge_face_counts(body.faces).min() == 2
     w = winding_numbers(cv, body.faces, joints[[0, 9, 4]] + np.array([0, 0, 0.0]))
     assert np.all(w > 0.9)

@@ -8,33 +8,25 @@ import numpy as np
 import pytest
 import torch
 
-from fite_core.body import load_body
+from fite_core.body.files import load_body
+from fite_core.body.lbs import body_in_canonical_pose, canonical_to_posed_transforms, pose_body
 from fite_core.cli import main as fite_main
+from fite_core.data.subject import ScanFrame, SubjectInfo, write_frame, write_subject_info
 from fite_core.errors import FiteError
-from fite_core.extract import (
-    blocked_fps,
-    extract_run,
-    farthest_point_sampling,
-    grid_mesh,
-    is_watertight,
-    mesh_components,
-    multires_grid,
-    template_info,
-)
-from fite_core.implicit import (
+from fite_core.geometry.mesh import face_normals, is_watertight, mesh_components
+from fite_core.geometry.sampling import blocked_fps, farthest_point_sampling
+from fite_core.skinning.deformer import forward_skin
+from fite_core.skinning.gaussian import JointGaussianField
+from fite_core.template.correspondences import (
     TRAIN_INIT_BONES,
-    JointGaussianField,
     SearchConfig,
     aggregate_occupancy,
-    canonical_to_posed_transforms,
-    forward_deform,
-    hand_vertex_mask,
     search_correspondences,
 )
-from fite_core.implicit_train import profile_config, train_template
-from fite_core.lbs import pose_body
-from fite_core.scans import ScanFrame, SubjectInfo, write_frame, write_subject_info
-from fite_core.template import ClothedTemplate, body_in_canonical_pose, face_normals
+from fite_core.template.extract import extract_run, grid_mesh, multires_grid, template_info
+from fite_core.template.package import ClothedTemplate
+from fite_core.template.samples import hand_vertex_mask
+from fite_core.template.train import profile_config, train_template
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +70,7 @@ def test_broyden_recovers_canonical_points_and_flags_failures(body, field):
     xc = xc + 0.02 * torch.randn(600, 3, generator=g)
     tfs = canonical_to_posed_transforms(body, _pose(3, 0.3))[0]
     transl = torch.tensor([0.2, -0.1, 0.3])
-    xd = forward_deform(field, xc, tfs, transl)
+    xd = forward_skin(field, xc, tfs, transl)
     c = search_correspondences(field, xd, tfs, transl, TRAIN_INIT_BONES)
     assert c.xc.shape == (600, len(TRAIN_INIT_BONES), 3)
     assert c.valid.any(1).all()
@@ -92,11 +84,11 @@ def test_broyden_recovers_canonical_points_and_flags_failures(body, field):
     # every valid candidate really solves LBS(x_c) = x_d
     flat = c.xc[c.valid]
     rep = xd[:, None].expand_as(c.xc)[c.valid]
-    assert (forward_deform(field, flat, tfs, transl) - rep).norm(dim=-1).max() < 2e-5
+    assert (forward_skin(field, flat, tfs, transl) - rep).norm(dim=-1).max() < 2e-5
     # with one Broyden step most searches do not converge; the flags agree with residuals
     short = search_correspondences(field, xd, tfs, transl, TRAIN_INIT_BONES,
                                    SearchConfig(max_steps=1, unique_tol=0.0))
-    res = (forward_deform(field, short.xc.reshape(-1, 3), tfs, transl)
+    res = (forward_skin(field, short.xc.reshape(-1, 3), tfs, transl)
            - xd[:, None].expand_as(short.xc).reshape(-1, 3)).norm(dim=-1).reshape(600, -1)
     assert (~short.valid).float().mean() > 0.5
     assert (res[~short.valid] >= 1e-5 * 0.999).all()
@@ -130,13 +122,13 @@ def test_marching_cubes_of_sphere_has_right_radius():
     assert abs(r.mean() - radius) < 2e-3 and r.std() < 2e-3
     assert is_watertight(f) and mesh_components(f, len(v))[0] == 1
     # outward orientation: positive volume close to the sphere's
-    from fite_core.extract import signed_volume
+    from fite_core.geometry.mesh import signed_volume
 
     assert abs(signed_volume(v, f) / (4 / 3 * np.pi * radius ** 3) - 1) < 0.02
 
 
 def test_farthest_point_sampling_spreads_points():
-    from fite_core.metrics import uniformity_cv
+    from fite_core.eval.metrics import uniformity_cv
 
     pts = torch.rand(4000, 3)
     for sel in (farthest_point_sampling(pts, 500), blocked_fps(pts, 500, blocks=8)):
@@ -219,7 +211,7 @@ def test_subject_errors_are_clear(tmp_path, body, field):
 
 
 def test_feature_grid_network_learns_a_shape_and_starts_as_the_sphere():
-    from fite_core.implicit import NetworkConfig, OccupancyNetwork
+    from fite_core.template.network import NetworkConfig, OccupancyNetwork
 
     torch.manual_seed(0)
     cfg = NetworkConfig(width=32, depth=3, skip_layer=1, weight_norm=False, grid_res=8,
@@ -253,9 +245,9 @@ def test_feature_grid_network_learns_a_shape_and_starts_as_the_sphere():
 
 
 def test_extraction_condition_modes():
-    from fite_core.extract import extraction_condition
-    from fite_core.implicit import pose_condition
-    from fite_core.lbs import canonical_pose
+    from fite_core.body.lbs import canonical_pose
+    from fite_core.template.extract import extraction_condition
+    from fite_core.template.network import pose_condition
 
     poses = np.stack([_pose(1), _pose(2)])
     assert torch.allclose(extraction_condition("mean", poses),
@@ -269,7 +261,8 @@ def test_extraction_condition_modes():
 
 
 def test_frame_selection_by_motion_and_stable_seeds():
-    from fite_core.implicit_train import filter_motions, frame_seed
+    from fite_core.data.subject import filter_motions
+    from fite_core.template.samples import frame_seed
 
     paths = [Path(f"{m}_{i:04d}.npz") for m in ("run", "squat", "walk") for i in range(3)]
     assert [p.stem for p in filter_motions(paths, ("walk", "run"))] == \
@@ -286,7 +279,7 @@ def test_field_switch_trains_and_extracts_with_the_runs_field(tmp_path, body, ca
     assert fite_main(["template", "train", "--subject", str(subj), "--profile", "tiny",
                       "--out", str(run), "--field", "nearest", "--steps", "3", "--quiet",
                       "--json"]) == 0
-    from fite_core.implicit_train import load_run_config
+    from fite_core.template.train import load_run_config
 
     cfg = load_run_config(run)
     assert cfg.field == "nearest"
@@ -302,7 +295,7 @@ def test_field_switch_trains_and_extracts_with_the_runs_field(tmp_path, body, ca
 
 
 def test_bench_template_rows(body):
-    from fite_core.implicit_train import bench_template
+    from fite_core.bench.template import bench_template
 
     rows = bench_template(steps=1, threads=1, body=body, frames=2, points=200,
                           fps_sizes=(400,))

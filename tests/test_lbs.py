@@ -4,17 +4,16 @@ import numpy as np
 import pytest
 import torch
 
-from fite_core.body import SMPL_PARENTS, BodyModel
-from fite_core.errors import FiteError
-from fite_core.lbs import (
-    axis_angle_to_matrix,
+from fite_core.body.lbs import (
     canonical_pose,
     joint_transforms,
-    matrix_to_axis_angle,
     pose_body,
     relative_transforms,
     skin_points,
 )
+from fite_core.body.model import SMPL_PARENTS, BodyModel
+from fite_core.errors import FiteError
+from fite_core.geometry.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 
 def toy_body(n: int = 200, seed: int = 0) -> BodyModel:

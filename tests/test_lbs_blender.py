@@ -12,9 +12,11 @@ from fite_blender.armature import (
     keyframe_sequence,
     read_pose,
 )
-from fite_core.body import SMPL_JOINT_NAMES, SMPL_PARENTS, load_body  # noqa: E402
+from fite_core.body.files import load_body
+from fite_core.body.lbs import pose_body
+from fite_core.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS
 from fite_core.errors import FiteError  # noqa: E402
-from fite_core.lbs import axis_angle_to_matrix, pose_body  # noqa: E402
+from fite_core.geometry.rotations import axis_angle_to_matrix
 
 pytestmark = pytest.mark.bpy
 

@@ -7,19 +7,17 @@ import pytest
 import torch
 import trimesh
 
-from fite_core.body import SMPL_PARENTS, BodyModel
+from fite_core.body.lbs import joint_transforms
+from fite_core.body.model import SMPL_PARENTS, BodyModel
 from fite_core.errors import FiteError
-from fite_core.lbs import joint_transforms
-from fite_core.learned_skinning import (
+from fite_core.skinning.deformer import deform_jacobian, forward_skin
+from fite_core.skinning.learned import (
     LearnedSkinningConfig,
     LearnedSkinningField,
-    deform_jacobian,
-    forward_skin,
-    implicit_correspondences,
     learned_field_for_body,
-    newton_correspondences,
     pretrain_on_body,
 )
+from fite_core.template.correspondences import implicit_correspondences, newton_correspondences
 
 JOINTS = np.array([[0.0, 0.0, 0.0]] + [[0.1 * np.sin(k), 0.05 * k - 0.6, 0.02 * np.cos(k)]
                                        for k in range(1, 24)], dtype=np.float64)
@@ -154,10 +152,11 @@ def test_pretrain_fits_body_weights_and_roundtrip(tmp_path):
 
 def make_toy_subject(root, n_train: int = 2):
     """A procedural body posed with small noise as the 'scans' (numpy only)."""
-    from fite_core.avatar import procedural_body
-    from fite_core.lbs import pose_body
-    from fite_core.scans import ScanFrame, SubjectInfo, write_frame, write_subject_info
-    from fite_core.template import face_normals, sample_mesh_surface
+    from tests.helpers import procedural_body
+
+    from fite_core.body.lbs import pose_body
+    from fite_core.data.subject import ScanFrame, SubjectInfo, write_frame, write_subject_info
+    from fite_core.geometry.mesh import face_normals, sample_mesh_surface
 
     body = procedural_body(subdivisions=1)
     body.save_npz(root / "body.npz")
@@ -177,13 +176,10 @@ def make_toy_subject(root, n_train: int = 2):
 def test_train_template_ls_updates_the_field_through_correspondences(tmp_path):
     import json
 
-    from fite_core.extract import extract_run
-    from fite_core.implicit_train import profile_config
-    from fite_core.learned_skinning import (
-        load_learned_field,
-        ls_profile_config,
-        train_template_ls,
-    )
+    from fite_core.skinning.learned import load_learned_field, ls_profile_config
+    from fite_core.template.extract import extract_run
+    from fite_core.template.train import profile_config
+    from fite_core.template.train_ls import train_template_ls
 
     subj = tmp_path / "subj"
     body = make_toy_subject(subj)

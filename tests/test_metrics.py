@@ -6,7 +6,7 @@ import torch
 import trimesh
 
 from fite_core.errors import FiteError
-from fite_core.metrics import mesh_metrics, point_metrics, uniformity_cv
+from fite_core.eval.metrics import mesh_metrics, point_metrics, uniformity_cv
 
 
 def grid(k: int = 5, spacing: float = 0.1) -> np.ndarray:

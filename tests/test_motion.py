@@ -6,22 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from fite_core.body import SMPL_PARENTS, BodyModel
+from fite_core.body.lbs import canonical_pose, pose_body
+from fite_core.body.model import SMPL_PARENTS, BodyModel
 from fite_core.errors import FiteError
-from fite_core.lbs import canonical_pose, pose_body
-from fite_core.motion import (
-    BUILTIN_MOTIONS,
-    PoseSequence,
-    axis_angle_to_quat,
-    joint_limits,
-    load_motion,
-    procedural_motion,
-    quat_to_axis_angle,
-    read_amass_npz,
-    save_amass_npz,
-    slerp,
-    warmup,
-)
+from fite_core.geometry.rotations import axis_angle_to_quat, quat_to_axis_angle, slerp
+from fite_core.motion.builtin import BUILTIN_MOTIONS, joint_limits, procedural_motion
+from fite_core.motion.files import load_motion, read_amass_npz, save_amass_npz
+from fite_core.motion.sequence import PoseSequence, warmup
 
 
 def toy_body(n: int = 120, seed: int = 0) -> BodyModel:

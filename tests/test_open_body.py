@@ -6,7 +6,8 @@ import igl
 import numpy as np
 import pytest
 
-from fite_core.body import SMPL_JOINT_NAMES, SMPL_PARENTS, load_body, open_body_path
+from fite_core.body.files import load_body, open_body_path
+from fite_core.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS
 
 
 @pytest.fixture(scope="module")

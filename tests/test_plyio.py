@@ -5,7 +5,7 @@ import pytest
 import trimesh
 
 from fite_core.errors import FiteError
-from fite_core.plyio import read_ply, write_ply
+from fite_core.geometry.ply import read_ply, write_ply
 
 
 def mesh(n: int = 30, seed: int = 0):

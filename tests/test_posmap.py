@@ -2,11 +2,9 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from tests.helpers import procedural_body
 
-from fite_core.avatar import procedural_body
-from fite_core.errors import FiteError
-from fite_core.lbs import canonical_pose, relative_transforms, skin_points
-from fite_core.posmap import (
+from fite_core.avatar.posmap import (
     PosmapConfig,
     PosmapRenderer,
     posmap_image,
@@ -14,7 +12,9 @@ from fite_core.posmap import (
     save_posmap_png,
     view_rotations,
 )
-from fite_core.template import template_from_body
+from fite_core.body.lbs import canonical_pose, relative_transforms, skin_points
+from fite_core.errors import FiteError
+from fite_core.template.package import template_from_body
 
 
 @pytest.fixture(scope="module")

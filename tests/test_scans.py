@@ -7,20 +7,18 @@ import pytest
 import trimesh
 
 from fite_core.cli import main as fite_main
-from fite_core.errors import FiteError
-from fite_core.fileio import save_npz_atomic
-from fite_core.scans import (
-    OccupancySampleConfig,
+from fite_core.data.occupancy import OccupancySampleConfig, occupancy_samples, outer_surface_samples
+from fite_core.data.subject import (
     ScanFrame,
     SubjectInfo,
-    occupancy_samples,
     open_subject,
-    outer_surface_samples,
     read_frame,
-    winding_numbers,
     write_frame,
     write_subject_info,
 )
+from fite_core.errors import FiteError
+from fite_core.fileio import save_npz_atomic
+from fite_core.geometry.mesh import winding_numbers
 
 
 def sphere(radius: float = 0.5, subdiv: int = 3, center=(0.0, 0.0, 0.0)):
@@ -254,7 +252,7 @@ def test_occupancy_of_sphere_matches_analytic(tmp_path):
 
 
 def test_subject_body_resolution(tmp_path):
-    from fite_core.body import load_body
+    from fite_core.body.files import load_body
 
     root = tmp_path / "s"
     write_subject_info(root, SubjectInfo(name="s"))

@@ -6,27 +6,22 @@ import torch
 import trimesh
 from scipy.spatial import Delaunay
 
-from fite_core.body import SMPL_PARENTS, BodyModel
+from fite_core.bench.skinning import reference_grid_sample
+from fite_core.body.lbs import body_in_canonical_pose
+from fite_core.body.model import SMPL_PARENTS, BodyModel
 from fite_core.cli import main as fite_main
 from fite_core.errors import FiteError
 from fite_core.fileio import load_npz, save_npz_atomic
-from fite_core.skinning import (
+from fite_core.geometry.mesh import vertex_normals
+from fite_core.skinning.diffused import (
     DiffusedFieldConfig,
-    NearestPointField,
     SkinningField,
     build_diffused_field,
     check_field,
     probe_lines,
-    reference_grid_sample,
 )
-from fite_core.skinning_solve import (
-    GridOperator,
-    GridSpec,
-    solve_field,
-    surface_gradients,
-    vertex_normals,
-)
-from fite_core.template import body_in_canonical_pose
+from fite_core.skinning.nearest import NearestPointField
+from fite_core.skinning.solver import GridOperator, GridSpec, solve_field, surface_gradients
 
 
 def sphere_body(weights: np.ndarray | None = None, subdivisions: int = 2, seed: int = 0

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import scipy.sparse
 
-from fite_core.body import SMPL_PARENTS, BodyModel, load_body
+from fite_core.body.files import load_body, load_body_npz, load_smpl_pkl, read_smpl_pkl_arrays
+from fite_core.body.model import SMPL_PARENTS, BodyModel
 from fite_core.errors import FiteError
-from fite_core.smpl_file import load_body_npz, load_smpl_pkl, read_smpl_pkl_arrays
 
 V = 40
 

@@ -9,9 +9,9 @@ pytestmark = pytest.mark.bpy
 def test_tiny_simulation_writes_valid_frames(tmp_path):
     from fite_blender.synth import SynthConfig, generate_subject
     from fite_blender.synth_cli import subject_stats
+    from fite_core.data.subject import open_subject
     from fite_core.fileio import load_npz, read_toml
-    from fite_core.garments import stand_in_body
-    from fite_core.scans import open_subject
+    from tests.helpers import stand_in_body
 
     body = stand_in_body(0.035)
     cfg = SynthConfig(outfit="skirt", motions=("walk", "squat"), frames=3, points=500,
@@ -63,8 +63,9 @@ def test_garment_follows_the_rig_from_the_canonical_pose():
     import torch
 
     from fite_blender import synth
-    from fite_core.garments import GarmentConfig, make_garment, stand_in_body
-    from fite_core.lbs import canonical_pose, relative_transforms, skin_points
+    from fite_core.body.lbs import canonical_pose, relative_transforms, skin_points
+    from fite_core.data.garments import GarmentConfig, make_garment
+    from tests.helpers import stand_in_body
 
     body = stand_in_body(0.04)
     g = make_garment(body, GarmentConfig(outfit="tight", resolution=0.06))

@@ -39,7 +39,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from fite_core.body import SMPL_JOINT_NAMES, SMPL_PARENTS, BodyModel  # noqa: E402
+from fite_core.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS, BodyModel  # noqa: E402
 from fite_core.errors import FiteError  # noqa: E402
 from fite_core.fileio import write_text_atomic  # noqa: E402
 

@@ -22,9 +22,9 @@ def main() -> None:
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    from fite_core.avatar import Avatar
-    from fite_core.avatar_train import load_subject_frames
-    from fite_core.template import face_normals
+    from fite_core.avatar.model import Avatar
+    from fite_core.data.subject import load_subject_frames
+    from fite_core.geometry.mesh import face_normals
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--avatar", required=True, type=Path)

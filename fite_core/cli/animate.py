@@ -7,8 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from fite_core.cli.common import print_json, progress
+from fite_core.cli.output import print_json
 from fite_core.errors import FiteError
+from fite_core.progress import progress
 
 FORMATS = ("ply", "npz", "pc2")
 
@@ -38,11 +39,11 @@ def animate(run: Path, motion: str, out: Path, formats: tuple[str, ...], mesh: b
             points: int | None = None, frames: int | None = None, subject: int | str = 0,
             batch: int = 4, quiet: bool = False) -> dict:
     """Run ``fite animate``; returns a summary dict (files written, counts)."""
-    from fite_core.avatar import Avatar
+    from fite_core.avatar.model import Avatar
     from fite_core.fileio import save_npz_atomic
-    from fite_core.motion import load_motion
-    from fite_core.plyio import write_ply
-    from fite_core.pointcache import write_pc2
+    from fite_core.geometry.ply import write_ply
+    from fite_core.geometry.pointcache import write_pc2
+    from fite_core.motion.files import load_motion
 
     bad = sorted(set(formats) - set(FORMATS))
     if bad or not formats:

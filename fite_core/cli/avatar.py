@@ -6,7 +6,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from fite_core.cli.common import print_json
+from fite_core.cli.output import print_json
 from fite_core.errors import FiteError
 
 
@@ -68,7 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     fs.add_argument("--json", action="store_true")
     fs.set_defaults(func=cmd_fit_scan)
 
-    from fite_core.avatar_mesh import MeshMaskConfig
+    from fite_core.avatar.mesh_mask import MeshMaskConfig
 
     mask_defaults = MeshMaskConfig()
     mm = asub.add_parser(
@@ -115,8 +115,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from fite_core.avatar import profile_config
-    from fite_core.avatar_train import train_avatar
+    from fite_core.avatar.config import profile_config
+    from fite_core.avatar.train import train_avatar
 
     over = {}
     if args.steps is not None:
@@ -140,7 +140,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from fite_core.avatar_train import evaluate_avatar
+    from fite_core.eval.avatar import evaluate_avatar
 
     which: int | str = int(args.which) if args.which.isdigit() else args.which
     rep = evaluate_avatar(args.run, args.subject, args.split, subject=which,
@@ -157,7 +157,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_fit_scan(args: argparse.Namespace) -> int:
-    from fite_core.avatar_train import fit_scan
+    from fite_core.avatar.fit_scan import fit_scan
 
     rec = fit_scan(args.avatar, args.scans, args.out, args.template, args.steps,
                    progress=not args.quiet)
@@ -169,8 +169,9 @@ def cmd_fit_scan(args: argparse.Namespace) -> int:
 
 
 def cmd_mesh_mask(args: argparse.Namespace) -> int:
-    from fite_core.avatar_mesh import MeshMaskConfig, fit_mesh_masks
-    from fite_core.avatar_train import load_subject_frames
+    from fite_core.avatar.mesh_mask import MeshMaskConfig
+    from fite_core.avatar.train import fit_mesh_masks
+    from fite_core.data.subject import load_subject_frames
 
     over = {k: v for k, v in (("max_stretch", args.max_stretch),
                               ("max_distance", args.max_distance)) if v is not None}
@@ -188,9 +189,9 @@ def cmd_mesh_mask(args: argparse.Namespace) -> int:
 
 
 def cmd_posmap(args: argparse.Namespace) -> int:
-    from fite_core.motion import load_motion
-    from fite_core.posmap import PosmapConfig, PosmapRenderer, save_posmap_png
-    from fite_core.template import ClothedTemplate
+    from fite_core.avatar.posmap import PosmapConfig, PosmapRenderer, save_posmap_png
+    from fite_core.motion.files import load_motion
+    from fite_core.template.package import ClothedTemplate
 
     tpl = ClothedTemplate.load(args.template)
     seq = load_motion(args.motion)
@@ -206,7 +207,7 @@ def cmd_posmap(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from fite_core.avatar import bench_avatar
+    from fite_core.bench.avatar import bench_avatar
 
     profiles = tuple(p for p in args.profiles.split(",") if p)
     counts = tuple(int(p) for p in args.points.split(",") if p)

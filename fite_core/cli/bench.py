@@ -21,10 +21,11 @@ import os
 import time
 from typing import Any
 
-import numpy as np
 import torch
 
-from fite_core.cli.common import print_json
+from fite_core.bench.avatar import bench_animate
+from fite_core.bench.reference import matmul_gflops
+from fite_core.cli.output import print_json
 
 SUITES: tuple[str, ...] = ("skinning", "template", "avatar", "animate")
 
@@ -48,21 +49,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_bench)
 
 
-def matmul_gflops(n: int = 1024, reps: int = 5) -> float:
-    """Dense float32 matmul rate (GFLOP/s) on the default device: the machine's reference."""
-    from fite_core.cli.common import default_device
-
-    dev = default_device()
-    a, b = torch.randn(n, n, device=dev), torch.randn(n, n, device=dev)
-    a @ b
-    if dev.type == "cuda":
-        torch.cuda.synchronize()
-    t = time.perf_counter()
-    for _ in range(reps):
-        a @ b
-    if dev.type == "cuda":
-        torch.cuda.synchronize()
-    return 2.0 * n ** 3 * reps / (time.perf_counter() - t) / 1e9
 
 
 def _emit(args: argparse.Namespace, rec: dict[str, Any]) -> None:
@@ -74,53 +60,6 @@ def _emit(args: argparse.Namespace, rec: dict[str, Any]) -> None:
         print(f"[{head}] {body}", flush=True)
 
 
-def bench_animate(points: int = 10000, frames: int = 8, profile: str = "cpu"
-                  ) -> dict[str, Any]:
-    """Per-frame ``Avatar.pose`` (frame by frame, as Blender's frame handler calls it) on
-    ``frames`` of the built-in walk, beside LBS of the same template points and the matmul
-    rate. The avatar has the ``profile``'s networks with untrained weights (speed only)."""
-    from fite_core.avatar import (
-        Avatar,
-        SubjectState,
-        bench_template,
-        make_nets,
-        profile_config,
-    )
-    from fite_core.avatar_nets import GEOM_CHANNELS
-    from fite_core.cli.common import default_device
-    from fite_core.evaluate import lbs_pose_points
-    from fite_core.motion import procedural_motion
-    from fite_core.posmap import PosmapConfig
-
-    dev = default_device()
-    cfg = profile_config(profile)
-    template = bench_template(points)
-    torch.manual_seed(0)
-    nets = make_nets(cfg).to(dev)
-    t0 = time.perf_counter()
-    state = SubjectState("bench", template, np.arange(template.num_points),
-                         PosmapConfig(resolution=cfg.resolution), dev)
-    setup_s = time.perf_counter() - t0
-    feats = torch.randn(state.num_points, GEOM_CHANNELS, device=dev) * 0.01
-    avatar = Avatar(None, cfg, nets, [state], [feats], 0, dev)  # type: ignore[arg-type]
-    seq = procedural_motion("walk", frames + 1)
-    avatar.pose(seq.poses[:1], seq.transl[:1])  # warm-up
-    t = time.perf_counter()
-    for i in range(1, frames + 1):
-        avatar.pose(seq.poses[i:i + 1], seq.transl[i:i + 1])
-    pose_s = (time.perf_counter() - t) / frames
-    idx = np.arange(template.num_points)
-    lbs_pose_points(template, idx, seq.poses[:1], seq.transl[:1])
-    t = time.perf_counter()
-    for i in range(1, frames + 1):
-        lbs_pose_points(template, idx, seq.poses[i:i + 1], seq.transl[i:i + 1])
-    lbs_s = (time.perf_counter() - t) / frames
-    return {"bench": "animate", "profile": profile, "device": dev.type,
-            "points": int(template.num_points), "frames": frames,
-            "resolution": cfg.resolution, "pose_frame_s": round(pose_s, 5),
-            "fps": round(1.0 / pose_s, 2), "ref_lbs_frame_s": round(lbs_s, 6),
-            "ratio_to_lbs": round(pose_s / max(lbs_s, 1e-9), 1),
-            "setup_s": round(setup_s, 3)}
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -141,7 +80,7 @@ def _bench(args: argparse.Namespace) -> int:
     missing: list[str] = []
     if "skinning" in only:
         try:
-            from fite_core.skinning import bench_skinning
+            from fite_core.bench.skinning import bench_skinning
         except ImportError:
             missing.append("skinning: fite_core.skinning.bench_skinning")
         else:
@@ -149,7 +88,7 @@ def _bench(args: argparse.Namespace) -> int:
             for row in bench_skinning(res, n_query=args.skinning_queries):
                 _emit(args, {"bench": "skinning", **row})
     if "template" in only:
-        from fite_core.implicit_train import bench_template
+        from fite_core.bench.template import bench_template
 
         rows = bench_template(steps=args.template_steps,
                               threads=args.threads or max(1, torch.get_num_threads()))
@@ -157,7 +96,7 @@ def _bench(args: argparse.Namespace) -> int:
             _emit(args, {"bench": "template", **row})
     if "avatar" in only:
         try:
-            from fite_core.avatar import bench_avatar
+            from fite_core.bench.avatar import bench_avatar
         except ImportError:
             missing.append("avatar: fite_core.avatar.bench_avatar")
         else:

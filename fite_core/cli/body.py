@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fite_core.cli.common import print_info, print_json, progress
+from fite_core.cli.output import print_info, print_json
+from fite_core.progress import progress
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -48,7 +49,7 @@ def body_summary(body: object) -> dict:
 
 
 def body_info(args: argparse.Namespace) -> int:
-    from fite_core.body import load_body
+    from fite_core.body.files import load_body
 
     print_info(body_summary(load_body(args.body)), args.json)
     return 0
@@ -57,11 +58,11 @@ def body_info(args: argparse.Namespace) -> int:
 def pose_cmd(args: argparse.Namespace) -> int:
     import torch
 
-    from fite_core.body import load_body
+    from fite_core.body.files import load_body
+    from fite_core.body.lbs import pose_body
     from fite_core.errors import FiteError
-    from fite_core.lbs import pose_body
-    from fite_core.motion import load_motion
-    from fite_core.plyio import write_ply
+    from fite_core.geometry.ply import write_ply
+    from fite_core.motion.files import load_motion
 
     if args.frames is not None and args.frames < 1:
         raise FiteError("bad frame count", field="--frames", expected=">= 1",

@@ -9,16 +9,17 @@ from typing import Any
 
 import numpy as np
 
-from fite_core.cli.common import print_json, progress
-from fite_core.errors import FiteError
-from fite_core.scans import (
+from fite_core.cli.output import print_json
+from fite_core.data.occupancy import outer_fraction
+from fite_core.data.subject import (
     SPLITS,
     ScanFrame,
     frame_from_arrays,
     load_frame_arrays,
     open_subject,
-    outer_fraction,
 )
+from fite_core.errors import FiteError
+from fite_core.progress import progress
 
 
 def register(sub: argparse._SubParsersAction) -> None:

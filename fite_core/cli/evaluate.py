@@ -6,7 +6,7 @@ import argparse
 import shlex
 from pathlib import Path
 
-from fite_core.cli.common import print_json
+from fite_core.cli.output import print_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -42,7 +42,7 @@ def reproduce_command(args: argparse.Namespace) -> str:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from fite_core.evaluate import EvalConfig, parse_variants, run_evaluation
+    from fite_core.eval.variants import EvalConfig, parse_variants, run_evaluation
 
     subjects = [Path(s) for s in args.subjects.split(",") if s.strip()]
     cfg = EvalConfig(profile=args.profile, split=args.split,

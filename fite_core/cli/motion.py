@@ -6,7 +6,7 @@ import argparse
 
 import numpy as np
 
-from fite_core.cli.common import print_info, print_json
+from fite_core.cli.output import print_info, print_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -47,15 +47,15 @@ def sequence_summary(seq: object) -> dict:
 
 
 def motion_info(args: argparse.Namespace) -> int:
-    from fite_core.motion import load_motion
+    from fite_core.motion.files import load_motion
 
     print_info(sequence_summary(load_motion(args.path, fps=args.fps)), args.json)
     return 0
 
 
 def motion_save(args: argparse.Namespace) -> int:
-    from fite_core.body import load_body
-    from fite_core.motion import load_motion, save_amass_npz
+    from fite_core.body.files import load_body
+    from fite_core.motion.files import load_motion, save_amass_npz
 
     seq = load_motion(args.path, fps=args.fps, frames=args.frames, seed=args.seed)
     if args.fps is not None and abs(seq.fps - args.fps) > 1e-9:

@@ -6,12 +6,12 @@ import argparse
 import sys
 from pathlib import Path
 
-from fite_core.cli.common import print_json
+from fite_core.cli.output import print_json
 from fite_core.errors import FiteError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from fite_core.skinning import DEFAULT_RESOLUTION
+    from fite_core.skinning.diffused import DEFAULT_RESOLUTION
 
     parser = sub.add_parser("skinning", help="diffused skinning fields: build, check, bench")
     ssub = parser.add_subparsers(dest="skinning_command", metavar="SUBCOMMAND")
@@ -56,8 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _build(args: argparse.Namespace) -> int:
-    from fite_core.body import load_body
-    from fite_core.skinning import DiffusedFieldConfig, build_diffused_field
+    from fite_core.body.files import load_body
+    from fite_core.skinning.diffused import DiffusedFieldConfig, build_diffused_field
 
     body = load_body(args.body)
     cfg = DiffusedFieldConfig(resolution=args.res,
@@ -81,8 +81,8 @@ def _build(args: argparse.Namespace) -> int:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from fite_core.body import load_body
-    from fite_core.skinning import SkinningField, check_field
+    from fite_core.body.files import load_body
+    from fite_core.skinning.diffused import SkinningField, check_field
 
     field = SkinningField.load(args.field)
     spec = args.body or field.meta.get("body_spec") or ""
@@ -104,8 +104,8 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from fite_core.body import load_body
-    from fite_core.skinning import bench_skinning
+    from fite_core.bench.skinning import bench_skinning
+    from fite_core.body.files import load_body
 
     try:
         res = [int(r) for r in str(args.res).split(",") if r.strip()]

@@ -9,7 +9,7 @@ from typing import Any
 
 import torch
 
-from fite_core.cli.common import print_json
+from fite_core.cli.output import print_json
 from fite_core.errors import FiteError
 
 
@@ -78,8 +78,8 @@ def _out(args: argparse.Namespace, rec: dict[str, Any]) -> None:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from fite_core.implicit_train import (
-        CONFIG_FILE,
+    from fite_core.runs import CONFIG_FILE
+    from fite_core.template.train import (
         FIELD_CHOICES,
         load_run_config,
         profile_config,
@@ -111,7 +111,8 @@ def _train(args: argparse.Namespace) -> int:
     else:
         cfg = profile_config(args.profile, **over)
     if cfg.field == "learned":
-        from fite_core.learned_skinning import ls_profile_config, train_template_ls
+        from fite_core.skinning.learned import ls_profile_config
+        from fite_core.template.train_ls import train_template_ls
 
         ls = train_template_ls(args.subject, run, cfg, ls_profile_config(
             cfg.profile if cfg.profile in ("cpu", "paper", "tiny") else "cpu"),
@@ -128,7 +129,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _extract(args: argparse.Namespace) -> int:
-    from fite_core.extract import extract_run, template_info
+    from fite_core.template.extract import extract_run, template_info
 
     tpl, stats = extract_run(args.run, args.out, n_points=args.points, cond_mode=args.cond)
     _out(args, {"out": str(args.out), **template_info(tpl), **stats})
@@ -136,24 +137,21 @@ def _extract(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from fite_core.extract import template_info
-    from fite_core.template import ClothedTemplate
+    from fite_core.template.extract import template_info
+    from fite_core.template.package import ClothedTemplate
 
     _out(args, template_info(ClothedTemplate.load(args.template)))
     return 0
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from fite_core.extract import evaluate_template, extract_run
-    from fite_core.implicit_train import (
-        CHECKPOINT_FILE,
-        eval_pools,
-        load_or_build_field,
-        load_trained_network,
-        occupancy_iou,
-    )
-    from fite_core.scans import open_subject
-    from fite_core.template import ClothedTemplate
+    from fite_core.data.subject import open_subject
+    from fite_core.eval.template import evaluate_template
+    from fite_core.runs import CHECKPOINT_FILE
+    from fite_core.template.extract import extract_run
+    from fite_core.template.package import ClothedTemplate
+    from fite_core.template.samples import eval_pools
+    from fite_core.template.train import load_or_build_field, load_trained_network, occupancy_iou
 
     target = Path(args.target)
     subject = open_subject(args.subject)
@@ -181,7 +179,7 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from fite_core.implicit_train import bench_template
+    from fite_core.bench.template import bench_template
 
     for row in bench_template(field_path=args.field, steps=args.steps, threads=args.threads):
         _out(args, row) if not args.json else print_json(row)

@@ -1,0 +1,81 @@
+"""Stage two's settings and profiles."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from fite_core.errors import FiteError
+
+CORRECTION_SCALE = 0.005
+
+OFFSET_SCALE = 0.01
+
+
+
+@dataclasses.dataclass
+class AvatarConfig:
+    """Stage-two settings (saved as ``config.toml`` in the run folder).
+
+    ``steps = 0`` means ``epochs`` x batches per epoch. ``num_points = 0``: every template
+    point; ``scan_points = 0``: every scan point per frame (else a fresh random subset each
+    step). ``normal_start``: fraction of training before which ``lambda_n`` is
+    ``lambda_n_early`` (250 of 400 epochs in the paper). ``lr_decay``: the final fraction of
+    training over which both learning rates fall (half cosine) to 5 % (0 = constant, the
+    paper's). ``mesh_knn``: neighbours whose features a mesh vertex takes;
+    ``mesh_smooth``: smoothing passes over the mesh output's displacements from plain LBS.
+    """
+
+    profile: str = "paper"
+    resolution: int = 256
+    unet_depth: int = 7
+    unet_width: int = 16
+    decoder_width: int = 256
+    num_points: int = 0
+    scan_points: int = 0
+    batch_size: int = 4
+    epochs: int = 400
+    steps: int = 0
+    lr_net: float = 3e-4
+    lr_feat: float = 5e-4
+    lr_decay: float = 0.0
+    lambda_p: float = 1e4
+    lambda_n: float = 1.0
+    lambda_n_early: float = 1e-6
+    normal_start: float = 0.625
+    lambda_c_reg: float = 4e2
+    lambda_r_reg: float = 2e3
+    lambda_g_reg: float = 1.0
+    feature_init_std: float = 0.01
+    checkpoint_every: int = 200
+    log_every: int = 10
+    mesh_knn: int = 8
+    mesh_smooth: int = 10
+    seed: int = 0
+
+
+
+PROFILES: dict[str, dict[str, Any]] = {
+    "paper": {},
+    # the best one-subject avatar in about 30 minutes on 2 CPU cores
+    # (posmaps 64x64 with 6 downsamplings, 2000 points, larger learning rates and an earlier
+    # normal-loss switch and a cosine learning-rate tail for the short schedule; 300 steps take
+    # about 7 minutes on 2 cores)
+    "cpu": {"profile": "cpu", "resolution": 64, "unet_depth": 6, "num_points": 2000,
+            "scan_points": 3000, "epochs": 0, "steps": 300, "lr_net": 1e-3, "lr_feat": 1e-3,
+            "lr_decay": 0.5, "normal_start": 0.3, "checkpoint_every": 20, "log_every": 5},
+    # seconds, for tests and smoke runs
+    "tiny": {"profile": "tiny", "resolution": 32, "unet_depth": 5, "unet_width": 4,
+             "decoder_width": 32, "num_points": 300, "scan_points": 400, "batch_size": 2,
+             "epochs": 0, "steps": 6, "checkpoint_every": 3, "log_every": 1},
+}
+
+
+
+def profile_config(name: str, **overrides: Any) -> AvatarConfig:
+    """The :class:`AvatarConfig` of profile ``paper``, ``cpu`` or ``tiny`` (plus overrides)."""
+    if name not in PROFILES:
+        raise FiteError("unknown profile", field="profile", expected=f"one of {list(PROFILES)}",
+                        found=repr(name))
+    cfg = dataclasses.replace(AvatarConfig(), **PROFILES[name])
+    return dataclasses.replace(cfg, **overrides)

@@ -1,0 +1,87 @@
+"""Stage-two training (paper A.4), novel-scan fitting (A.6) and evaluation.
+
+Losses per frame (model points ``x`` with normals ``n``; scan points ``s`` with normals
+``m``; nearest pairs found without gradient (k-d tree on CPU, chunked distances on CUDA),
+gradients through the chosen pairs):
+
+    L = lambda_p (mean_s |s - x(s)|^2 + mean_x ((x - s(x)) . m(x))^2)
+      + lambda_n mean_x |n - m(x)|_1 + lambda_c mean |0.005 C(z)|^2
+      + lambda_r mean |0.01 r|^2 + lambda_g mean z^2
+
+Every random choice of step ``k`` (batch order, scan subsets) derives from ``(seed, k)``, so a
+run resumed from its checkpoint reproduces the uninterrupted run exactly.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from fite_core.avatar.config import AvatarConfig
+
+# ------------------------------------------------------------------- losses
+
+
+def nearest(src: torch.Tensor, dst: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
+    """Index ``[M]`` of the nearest ``dst [N,3]`` point to each ``src [M,3]`` (no gradient)."""
+    if src.device.type == "cpu":
+        from scipy.spatial import cKDTree
+
+        _, idx = cKDTree(dst.detach().numpy()).query(src.detach().numpy(), k=1)
+        return torch.as_tensor(idx, dtype=torch.int64)
+    with torch.no_grad():
+        return torch.cat([torch.cdist(src[i:i + chunk], dst).argmin(1)
+                          for i in range(0, src.shape[0], chunk)])
+
+
+
+def frame_losses(pred: torch.Tensor, pred_n: torch.Tensor, gt: torch.Tensor, gt_n: torch.Tensor
+                 ) -> dict[str, torch.Tensor]:
+    """Chamfer terms and the normal term for one frame: ``pred [N,3]``, ``gt [M,3]``."""
+    i_s2m = nearest(gt, pred).to(pred.device)
+    i_m2s = nearest(pred, gt).to(pred.device)
+    s2m = ((gt - pred[i_s2m]) ** 2).sum(-1).mean()
+    m = gt_n[i_m2s]
+    m2s = (((pred - gt[i_m2s]) * m).sum(-1) ** 2).mean()
+    normal = (pred_n - m).abs().sum(-1).mean()
+    return {"s2m": s2m, "m2s": m2s, "normal": normal}
+
+
+
+LR_FLOOR = 0.05
+
+
+
+def lr_factor(config: AvatarConfig, step: int, total: int) -> float:
+    """The learning-rate multiplier at ``step`` of ``total``: 1, then over the final
+    ``config.lr_decay`` of training a half cosine down to :data:`LR_FLOOR`."""
+    start = (1.0 - config.lr_decay) * total
+    if config.lr_decay <= 0 or step < start or total <= 0:
+        return 1.0
+    t = min(1.0, (step - start) / max(total - start, 1e-9))
+    return LR_FLOOR + (1.0 - LR_FLOOR) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
+
+def lambda_n_at(config: AvatarConfig, step: int, total: int) -> float:
+    return config.lambda_n if step >= config.normal_start * total else config.lambda_n_early
+
+
+
+def batch_loss(config: AvatarConfig, out: dict[str, torch.Tensor], feats: torch.Tensor,
+               gt: torch.Tensor, gt_n: torch.Tensor, lam_n: float
+               ) -> tuple[torch.Tensor, dict[str, float]]:
+    terms = [frame_losses(out["points"][b], out["normals"][b], gt[b], gt_n[b])
+             for b in range(gt.shape[0])]
+    s2m = torch.stack([t["s2m"] for t in terms]).mean()
+    m2s = torch.stack([t["m2s"] for t in terms]).mean()
+    normal = torch.stack([t["normal"] for t in terms]).mean()
+    reg_r = (out["offset"] ** 2).sum(-1).mean()
+    reg_c = (out["correction"] ** 2).sum(-1).mean()
+    reg_g = (feats ** 2).mean()
+    loss = (config.lambda_p * (s2m + m2s) + lam_n * normal + config.lambda_c_reg * reg_c
+            + config.lambda_r_reg * reg_r + config.lambda_g_reg * reg_g)
+    parts = {"s2m": s2m.item(), "m2s": m2s.item(), "normal": normal.item(),
+             "reg_r": reg_r.item(), "reg_c": reg_c.item(), "reg_g": reg_g.item()}
+    return loss, parts

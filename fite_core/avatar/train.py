@@ -1,0 +1,343 @@
+"""Stage-two training (paper A.4), novel-scan fitting (A.6) and evaluation.
+
+Losses per frame (model points ``x`` with normals ``n``; scan points ``s`` with normals
+``m``; nearest pairs found without gradient (k-d tree on CPU, chunked distances on CUDA),
+gradients through the chosen pairs):
+
+    L = lambda_p (mean_s |s - x(s)|^2 + mean_x ((x - s(x)) . m(x))^2)
+      + lambda_n mean_x |n - m(x)|_1 + lambda_c mean |0.005 C(z)|^2
+      + lambda_r mean |0.01 r|^2 + lambda_g mean z^2
+
+Every random choice of step ``k`` (batch order, scan subsets) derives from ``(seed, k)``, so a
+run resumed from its checkpoint reproduces the uninterrupted run exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fite_core.avatar.config import AvatarConfig
+from fite_core.avatar.decode import SubjectState, decode_points
+from fite_core.avatar.features import model_point_index
+from fite_core.avatar.losses import batch_loss, lambda_n_at, lr_factor
+from fite_core.avatar.mesh_mask import MeshMaskConfig, fit_face_mask, save_mesh_masks
+from fite_core.avatar.model import CHECKPOINT_FORMAT, load_checkpoint
+from fite_core.avatar.networks import GEOM_CHANNELS, make_nets
+from fite_core.avatar.posmap import PosmapConfig
+from fite_core.data.subject import SubjectFrames, load_subject_frames
+from fite_core.device import resolve_device
+from fite_core.errors import FiteError
+from fite_core.fileio import atomic_path, load_config, save_config
+from fite_core.runs import read_log_upto
+from fite_core.template.package import ClothedTemplate
+
+# ------------------------------------------------------------------- schedule
+
+
+def epoch_batches(sizes: list[int], batch: int, seed: int, epoch: int
+                  ) -> list[tuple[int, np.ndarray]]:
+    """The batches of one epoch: ``(subject, frame indices)``, single-subject, shuffled."""
+    rng = np.random.default_rng([seed, 1, epoch])
+    out = []
+    for s, n in enumerate(sizes):
+        perm = rng.permutation(n)
+        out += [(s, perm[i:i + batch]) for i in range(0, n, batch)]
+    order = rng.permutation(len(out))
+    return [out[i] for i in order]
+
+
+
+def batches_per_epoch(sizes: list[int], batch: int) -> int:
+    return sum(-(-n // batch) for n in sizes)
+
+
+
+def total_steps(config: AvatarConfig, sizes: list[int]) -> int:
+    if config.steps > 0:
+        return int(config.steps)
+    return int(config.epochs) * batches_per_epoch(sizes, config.batch_size)
+
+
+
+# ------------------------------------------------------------------- run folder
+
+
+def _log(path: Path, record: dict[str, Any]) -> None:
+    with open(path, "a", encoding="utf-8") as fh:
+        fh.write(json.dumps(record) + "\n")
+
+
+
+def _trim_log(path: Path, step: int) -> None:
+    """Drop log lines written after the checkpoint being resumed from."""
+    if not path.exists():
+        return
+    keep = read_log_upto(path, step)
+    with atomic_path(path) as tmp:
+        tmp.write_text("".join(x + "\n" for x in keep), "utf-8")
+
+
+
+def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+
+class Trainer:
+    """Holds a model under training: networks, per-subject features, optimiser."""
+
+    def __init__(self, config: AvatarConfig, run_dir: Path, subjects: list[dict[str, str]],
+                 templates: list[ClothedTemplate], device: torch.device,
+                 train_networks: bool = True) -> None:
+        self.config = config
+        self.run_dir = run_dir
+        self.subjects = subjects
+        self.device = device
+        self.train_networks = train_networks
+        torch.manual_seed(config.seed)
+        self.nets = make_nets(config).to(device)
+        pm_cfg = PosmapConfig(resolution=config.resolution)
+        self.states = []
+        self.features = torch.nn.ParameterList()
+        gen = torch.Generator().manual_seed(config.seed)
+        for info, tpl in zip(subjects, templates, strict=True):
+            idx = model_point_index(tpl, config.num_points, config.seed)
+            self.states.append(SubjectState(info["name"], tpl, idx, pm_cfg, device))
+            f = torch.randn(len(idx), GEOM_CHANNELS, generator=gen) * config.feature_init_std
+            self.features.append(torch.nn.Parameter(f.to(device)))
+        self.make_optimizer()
+        self.step = 0
+        self.elapsed = 0.0
+
+    def make_optimizer(self) -> None:
+        groups = [{"params": list(self.features.parameters()), "lr": self.config.lr_feat}]
+        if self.train_networks:
+            groups.insert(0, {"params": list(self.nets.parameters()), "lr": self.config.lr_net})
+        else:
+            for p in self.nets.parameters():
+                p.requires_grad_(False)
+        self.base_lrs = [float(g["lr"]) for g in groups]  # what lr_factor scales each step
+        self.optim = torch.optim.Adam(groups)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "format": CHECKPOINT_FORMAT, "step": self.step, "elapsed": self.elapsed,
+            "config": dataclasses.asdict(self.config), "subjects": self.subjects,
+            "nets": self.nets.state_dict(), "optim": self.optim.state_dict(),
+            "features": [f.detach().cpu() for f in self.features],
+            "point_index": [torch.as_tensor(s.point_index) for s in self.states],
+            "torch_rng": torch.get_rng_state(), "train_networks": self.train_networks,
+        }
+
+    def load_state(self, ck: dict[str, Any]) -> None:
+        self.nets.load_state_dict(ck["nets"])
+        with torch.no_grad():
+            for f, g in zip(self.features, ck["features"], strict=True):
+                if f.shape != g.shape:
+                    raise FiteError("checkpoint features do not match the run", field="features",
+                                    expected=str(list(f.shape)), found=str(list(g.shape)))
+                f.copy_(g.to(self.device))
+        self.optim.load_state_dict(ck["optim"])
+        self.step = int(ck["step"])
+        self.elapsed = float(ck.get("elapsed", 0.0))
+        torch.set_rng_state(ck["torch_rng"])
+
+    def train_step(self, data: list[SubjectFrames], s: int, frames: np.ndarray, total: int
+                   ) -> dict[str, float]:
+        cfg = self.config
+        rng = np.random.default_rng([cfg.seed, 2, self.step])
+        d = data[s]
+        gt = d.points[frames]
+        gt_n = d.normals[frames]
+        if 0 < cfg.scan_points < gt.shape[1]:
+            sel = rng.choice(gt.shape[1], size=cfg.scan_points, replace=False)
+            gt, gt_n = gt[:, sel], gt_n[:, sel]
+        dev = self.device
+        self.nets.train(self.train_networks)
+        poses = torch.as_tensor(d.poses[frames], device=dev)
+        transl = torch.as_tensor(d.transl[frames], device=dev)
+        out = decode_points(self.nets, self.states[s], self.features[s], poses, transl)
+        lam_n = lambda_n_at(cfg, self.step, total)
+        loss, parts = batch_loss(cfg, out, self.features[s], torch.as_tensor(gt, device=dev),
+                                 torch.as_tensor(gt_n, device=dev), lam_n)
+        if not torch.isfinite(loss):
+            raise FiteError("training diverged (non-finite loss)", path=self.run_dir,
+                            field="loss", found=str(loss.item()), expected="a finite loss")
+        factor = lr_factor(cfg, self.step, total)
+        for group, base in zip(self.optim.param_groups, self.base_lrs, strict=True):
+            group["lr"] = base * factor
+        self.optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optim.step()
+        self.step += 1
+        return {"loss": loss.item(), **parts, "lambda_n": lam_n}
+
+
+
+def _copy_templates(run_dir: Path, template_paths: list[Path], names: list[str]) -> list[str]:
+    rel = []
+    (run_dir / "templates").mkdir(parents=True, exist_ok=True)
+    for i, (p, name) in enumerate(zip(template_paths, names, strict=True)):
+        dst = run_dir / "templates" / f"{i}_{name}.npz"
+        tpl = ClothedTemplate.load(p)
+        if not dst.exists():
+            tpl.save(dst)
+        rel.append(str(dst.relative_to(run_dir)))
+    return rel
+
+
+
+def run_training(
+    trainer: Trainer,
+    data: list[SubjectFrames],
+    stop_after: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train from ``trainer.step`` to the end (or to ``stop_after`` steps), checkpointing and
+    logging into the run folder. Returns the final log record."""
+    from fite_core.progress import progress as bar
+
+    cfg = trainer.config
+    run_dir = trainer.run_dir
+    sizes = [d.num_frames for d in data]
+    total = total_steps(cfg, sizes)
+    per_epoch = batches_per_epoch(sizes, cfg.batch_size)
+    log_path = run_dir / "log.jsonl"
+    ck_path = run_dir / "checkpoint.pt"
+    end = total if stop_after is None else min(total, stop_after)
+    t_start = time.perf_counter() - trainer.elapsed
+    last: dict[str, Any] = {}
+    epoch_cache: dict[int, list[tuple[int, np.ndarray]]] = {}
+    for _ in bar(range(trainer.step, end), desc="avatar", total=end - trainer.step,
+                 quiet=not progress):
+        epoch, pos = divmod(trainer.step, per_epoch)
+        if epoch not in epoch_cache:
+            epoch_cache = {epoch: epoch_batches(sizes, cfg.batch_size, cfg.seed, epoch)}
+        s, frames = epoch_cache[epoch][pos]
+        parts = trainer.train_step(data, s, frames, total)
+        trainer.elapsed = time.perf_counter() - t_start
+        last = {"step": trainer.step, "total": total, "time": round(trainer.elapsed, 3),
+                "epoch": epoch, **{k: float(v) for k, v in parts.items()}}
+        if trainer.step % max(cfg.log_every, 1) == 0 or trainer.step == end:
+            _log(log_path, last)
+        if trainer.step % max(cfg.checkpoint_every, 1) == 0 or trainer.step == end:
+            save_checkpoint(ck_path, trainer.state_dict())
+    if trainer.step >= total:
+        done = {"event": "done", "step": trainer.step, "total": total,
+                "time": round(trainer.elapsed, 3), "loss": last.get("loss")}
+        _log(log_path, done)
+        return done
+    return last
+
+
+
+def open_run(run_dir: Path, config: AvatarConfig, subjects: list[dict[str, str]],
+              template_paths: list[Path], device: torch.device, train_networks: bool,
+              resume: bool) -> Trainer:
+    ck_path = run_dir / "checkpoint.pt"
+    if resume and ck_path.exists():
+        old = load_config(AvatarConfig, run_dir / "config.toml")
+        if dataclasses.asdict(old) != dataclasses.asdict(config):
+            diff = [k for k, v in dataclasses.asdict(config).items()
+                    if dataclasses.asdict(old)[k] != v]
+            raise FiteError("the run folder was started with another configuration (use a new "
+                            "--out or delete it)", path=run_dir / "config.toml", field=diff[0],
+                            expected=str(getattr(old, diff[0])),
+                            found=str(getattr(config, diff[0])))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    rel = _copy_templates(run_dir, template_paths, [s["name"] for s in subjects])
+    for s, r in zip(subjects, rel, strict=True):
+        s["template"] = r
+    templates = [ClothedTemplate.load(run_dir / r) for r in rel]
+    trainer = Trainer(config, run_dir, subjects, templates, device, train_networks)
+    if resume and ck_path.exists():
+        ck = load_checkpoint(ck_path)
+        trainer.load_state(ck)
+        _trim_log(run_dir / "log.jsonl", trainer.step)
+    else:
+        (run_dir / "log.jsonl").unlink(missing_ok=True)
+    save_config(config, run_dir / "config.toml")
+    return trainer
+
+
+
+def train_avatar(
+    subject_dirs: list[str | Path],
+    template_paths: list[str | Path],
+    out: str | Path,
+    config: AvatarConfig,
+    stop_after: int | None = None,
+    resume: bool = True,
+    device: str | torch.device | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train a (multi-subject) avatar into the run folder ``out``; resumes when ``out`` holds
+    a checkpoint of the same configuration. One template per subject (or one for all)."""
+    if len(template_paths) == 1 and len(subject_dirs) > 1:
+        template_paths = list(template_paths) * len(subject_dirs)
+    if len(template_paths) != len(subject_dirs):
+        raise FiteError("one template per subject", field="--template",
+                        expected=f"{len(subject_dirs)} templates", found=str(len(template_paths)))
+    data = [load_subject_frames(d, "train") for d in subject_dirs]
+    subjects = [{"name": d.name, "root": str(Path(p).resolve())}
+                for d, p in zip(data, subject_dirs, strict=True)]
+    trainer = open_run(Path(out), config, subjects, [Path(p) for p in template_paths],
+                        resolve_device(device), True, resume)
+    return finish_run(Path(out), run_training(trainer, data, stop_after, progress), data, device)
+
+
+
+def finish_run(run_dir: Path, last: dict[str, Any], data: list[SubjectFrames],
+               device: str | torch.device | None) -> dict[str, Any]:
+    """After the final step: fit the mesh mask (:mod:`fite_core.avatar_mesh`) unless the run
+    folder has one. ``last`` is :func:`run_training`'s record, returned."""
+    from fite_core.avatar.mesh_mask import MESH_MASK_FILE
+
+    if last.get("event") == "done" and not (run_dir / MESH_MASK_FILE).exists():
+        fit_mesh_masks(run_dir, data, device=device)
+    return last
+
+
+
+def config_from_run(run: str | Path) -> AvatarConfig:
+    return load_config(AvatarConfig, Path(run) / "config.toml")
+
+
+
+def fit_mesh_masks(avatar_run: str | Path, frames: Sequence[Any],
+                   config: MeshMaskConfig | None = None, device: Any = None) -> list[np.ndarray]:
+    """Fit and save the face mask of every subject of a trained run.
+
+    ``frames``: per subject of the run, its training frames (``SubjectFrames``: ``poses
+    [T,72]``, ``transl [T,3]``, ``points [T,M,3]``). Returns the masks.
+    """
+    from fite_core.avatar.model import Avatar
+
+    config = config or MeshMaskConfig()
+    first = Avatar.load(avatar_run, device=device, mesh_mask=False)
+    if len(first.subjects) != len(frames):
+        raise FiteError("one subject folder per subject of the run", path=avatar_run,
+                        field="subjects", expected=f"{len(first.subjects)} ({first.subjects})",
+                        found=str(len(frames)))
+    masks = []
+    for s, data in enumerate(frames):
+        av = first if s == 0 else Avatar.load(avatar_run, subject=s, device=device,
+                                              mesh_mask=False)
+        count = min(max(1, config.frames), data.num_frames)
+        pick = np.unique(np.linspace(0, data.num_frames - 1, count).round().astype(int))
+        posed = av.pose_mesh(data.poses[pick], data.transl[pick])
+        skinned = av.pose_mesh_lbs(data.poses[pick], data.transl[pick])
+        masks.append(fit_face_mask(np.asarray(av.template.mesh_vertices), av.mesh_faces,
+                                   list(posed), [data.points[i] for i in pick], config,
+                                   list(skinned)))
+    save_mesh_masks(avatar_run, masks, config)
+    return masks

@@ -1,0 +1,486 @@
+"""The paper's comparisons (Tables S1/S3/S5; DESIGN.md section 9): variants, training, tables.
+
+Variants, each made by the same stage-one and stage-two trainers with one switch:
+
+- ``FITE``: stage one with the diffused skinning field, stage two on its template.
+- ``FITE-NS``: the nearest-body-point field (``fite_core.skinning.NearestPointField``) in
+  stage one and for the template's weights.
+- ``FITE-LS``: stage one with a skinning network learned jointly, as SNARF
+  (``fite_core.learned_skinning``); the template's weights come from that network.
+- ``POP+PPE``: stage two on the minimal body as the template
+  (``fite_core.template.template_from_body``): FITE minus the learned template.
+- ``LBS``: FITE's template posed by linear blend skinning alone (no stage two).
+
+A report folder holds ``runs/<subject>/<variant-dir>/`` (``template_run/``, ``template.npz``,
+``avatar_run/``; LBS reuses FITE's template), ``fields/`` (diffused fields, one per body and
+resolution), ``results.md``, ``results.json`` and ``plots/``. Runs found there are reused
+(resumed when unfinished).
+
+Metrics per test frame: ``fite_core.metrics.point_metrics`` of the model's points and normals
+against the frame's ``scan_pc``/``scan_n`` (distances over the scan's bounding-box diagonal),
+and ``uniformity_cv`` of the model's points; averaged per (variant, outfit, split kind).
+The test split holds interpolation and extrapolation frames: ``splits.toml`` of the subject
+(written by the synthetic generator) says which.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fite_core.data.splits import SPLIT_KINDS, frame_kinds
+from fite_core.errors import FiteError
+from fite_core.eval.report import write_report
+from fite_core.fileio import read_toml, save_config
+
+VARIANTS: tuple[str, ...] = ("POP+PPE", "FITE-LS", "FITE-NS", "FITE", "LBS")
+"""Table S5's rows (POP with UV encoding is not reproduced) plus the LBS baseline."""
+
+VARIANT_DIRS: dict[str, str] = {"POP+PPE": "pop_ppe", "FITE-LS": "fite_ls",
+                                "FITE-NS": "fite_ns", "FITE": "fite", "LBS": "lbs"}
+
+D_CHAM_SCALE = 1e5
+
+FIELD_RESOLUTION: dict[str, int] = {"tiny": 16, "cpu": 96, "paper": 256}
+"""Diffused-field grid per profile (the reference's is 256^3)."""
+
+
+
+@dataclasses.dataclass
+class EvalConfig:
+    """How ``fite eval`` trains and evaluates (saved as ``REPORT_DIR/eval.toml``).
+
+    ``profile`` picks every trainer's profile (``tiny``, ``cpu``, ``paper``); ``split`` the
+    subjects' folder evaluated (``test`` holds interpolation and extrapolation frames);
+    ``max_frames`` caps the frames per (outfit, split kind), 0 = all; ``field_resolution``
+    0 = :data:`FIELD_RESOLUTION` of the profile.
+    """
+
+    profile: str = "cpu"
+    split: str = "test"
+    variants: tuple = VARIANTS
+    max_frames: int = 0
+    field_resolution: int = 0
+    seed: int = 0
+
+
+
+def parse_variants(text: str | Sequence[str]) -> list[str]:
+    """``"all"`` or a comma list of variant names (case-insensitive; directory names such as
+    ``fite_ns`` work too) -> names in :data:`VARIANTS` order."""
+    items = [t.strip() for t in (text.split(",") if isinstance(text, str) else text)]
+    items = [t for t in items if t]
+    if not items or any(t.lower() == "all" for t in items):
+        return list(VARIANTS)
+    lookup = {v.lower(): v for v in VARIANTS}
+    lookup.update({d: v for v, d in VARIANT_DIRS.items()})
+    chosen = set()
+    for t in items:
+        key = t.lower()
+        if key not in lookup:
+            raise FiteError("unknown variant", field="--variants",
+                            expected=f"'all' or some of {list(VARIANTS)}", found=repr(t))
+        chosen.add(lookup[key])
+    return [v for v in VARIANTS if v in chosen]
+
+
+
+# ----------------------------------------------------------------------------- runs
+
+
+@dataclasses.dataclass
+class VariantRun:
+    """Where a variant's artefacts for one subject live.
+
+    ``root``: ``runs/<subject>/<variant-dir>``; ``template``: the clothed template ``.npz``
+    (LBS: FITE's); ``template_run``: stage one's run (None for POP+PPE); ``avatar_run``: stage
+    two's run (None for LBS).
+    """
+
+    variant: str
+    subject: str
+    root: Path
+    template: Path
+    template_run: Path | None
+    avatar_run: Path | None
+
+
+
+def variant_run(report_dir: str | Path, subject_name: str, variant: str) -> VariantRun:
+    """The paths of ``variant`` for ``subject_name`` in a report folder."""
+    if variant not in VARIANT_DIRS:
+        raise FiteError("unknown variant", field="variant", expected=str(list(VARIANTS)),
+                        found=repr(variant))
+    base = Path(report_dir) / "runs" / subject_name
+    root = base / VARIANT_DIRS[variant]
+    if variant == "LBS":
+        fite = base / VARIANT_DIRS["FITE"]
+        return VariantRun(variant, subject_name, root, fite / "template.npz",
+                          fite / "template_run", None)
+    return VariantRun(variant, subject_name, root, root / "template.npz",
+                      None if variant == "POP+PPE" else root / "template_run",
+                      root / "avatar_run")
+
+
+
+def run_finished(run_dir: Path | None) -> bool:
+    """A run folder whose ``log.jsonl`` ends with ``{"event": "done"}`` at its total and that
+    holds ``checkpoint.pt``."""
+    if run_dir is None:
+        return False
+    log = run_dir / "log.jsonl"
+    if not (run_dir / "checkpoint.pt").exists() or not log.exists():
+        return False
+    last = None
+    for line in log.read_text("utf-8").splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        last = rec
+    return bool(last and last.get("event") == "done"
+                and int(last.get("step", -1)) >= int(last.get("total", 0)))
+
+
+
+def diffused_field_path(report_dir: str | Path, body: Any, resolution: int,
+                        progress: bool = True) -> Path:
+    """``REPORT_DIR/fields/<body>-<R>.npz``, built on first use (shared by the subjects of a
+    body)."""
+    from fite_core.skinning.diffused import DiffusedFieldConfig, build_diffused_field
+
+    path = Path(report_dir) / "fields" / f"{body.fingerprint()}-{resolution}.npz"
+    if not path.exists():
+        coarsest = min(16, max(4, resolution // 2))
+        field = build_diffused_field(body, DiffusedFieldConfig(resolution=resolution,
+                                                               coarsest=coarsest),
+                                     progress=progress)
+        field.save(path)
+    return path
+
+
+
+def _template_config(profile: str) -> Any:
+    from fite_core.template.train import profile_config
+
+    return profile_config(profile)
+
+
+
+def _avatar_config(profile: str) -> Any:
+    from fite_core.avatar.config import profile_config
+
+    return profile_config(profile)
+
+
+
+def prepare_template(subject_dir: str | Path, variant: str, report_dir: str | Path,
+                     config: EvalConfig, progress: bool = True) -> Path:
+    """Train stage one of ``variant`` (or build POP+PPE's body template) unless done, and
+    extract its template. Returns the template path."""
+    from fite_core.data.subject import open_subject
+    from fite_core.template.extract import extract_run
+
+    subject = open_subject(subject_dir)
+    vr = variant_run(report_dir, subject.info.name, variant)
+    if variant == "LBS":
+        return prepare_template(subject_dir, "FITE", report_dir, config, progress)
+    if vr.template.exists():
+        return vr.template
+    body = subject.load_body()
+    vr.root.mkdir(parents=True, exist_ok=True)
+    tcfg = _template_config(config.profile)
+    if variant == "POP+PPE":
+        from fite_core.template.package import template_from_body
+
+        tpl = template_from_body(body, tcfg.n_points, seed=config.seed)
+        tpl.meta.update({"variant": variant})
+        tpl.save(vr.template)
+        return vr.template
+    assert vr.template_run is not None
+    if variant == "FITE-LS":
+        from fite_core.skinning.learned import load_learned_field, ls_profile_config
+        from fite_core.template.train_ls import train_template_ls
+
+        if not run_finished(vr.template_run):
+            train_template_ls(subject.root, vr.template_run, tcfg,
+                              ls_profile_config(config.profile), progress=progress)
+        field: Any = load_learned_field(vr.template_run, body=body)
+    else:
+        from fite_core.template.train import train_template
+
+        if variant == "FITE-NS":
+            from fite_core.skinning.nearest import NearestPointField
+
+            field = NearestPointField(body)
+            if not run_finished(vr.template_run):
+                train_template(subject.root, vr.template_run, tcfg, field=field,
+                               progress=progress)
+        else:
+            from fite_core.skinning.diffused import SkinningField
+
+            res = config.field_resolution or FIELD_RESOLUTION.get(config.profile, 96)
+            fpath = diffused_field_path(report_dir, body, res, progress)
+            if not run_finished(vr.template_run):
+                train_template(subject.root, vr.template_run, tcfg, field_path=fpath,
+                               progress=progress)
+            field = SkinningField.load(fpath, body=body)
+    tpl, _ = extract_run(vr.template_run, vr.template, field=field)
+    return vr.template
+
+
+
+def prepare_avatar(subject_dir: str | Path, variant: str, report_dir: str | Path,
+                   config: EvalConfig, progress: bool = True) -> Path | None:
+    """Train stage two of ``variant`` on its template unless done (None for LBS)."""
+    from fite_core.avatar.train import train_avatar
+    from fite_core.data.subject import open_subject
+
+    template = prepare_template(subject_dir, variant, report_dir, config, progress)
+    if variant == "LBS":
+        return None
+    subject = open_subject(subject_dir)
+    vr = variant_run(report_dir, subject.info.name, variant)
+    assert vr.avatar_run is not None
+    if not run_finished(vr.avatar_run):
+        train_avatar([subject.root], [template], vr.avatar_run, _avatar_config(config.profile),
+                     progress=progress)
+    return vr.avatar_run
+
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def lbs_pose_points(template: Any, index: np.ndarray, poses: np.ndarray, transl: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The template's points ``index [N]`` posed by LBS with their own weights.
+
+    ``poses [T, 72]``, ``transl [T, 3]`` -> ``(points [T, N, 3], normals [T, N, 3])``.
+    """
+    from fite_core.body.lbs import relative_transforms
+
+    pts = torch.as_tensor(np.asarray(template.points, np.float32)[index])
+    nrm = torch.as_tensor(np.asarray(template.normals, np.float32)[index])
+    w = torch.as_tensor(np.asarray(template.point_weights, np.float32)[index])
+    t = relative_transforms(torch.as_tensor(poses, dtype=torch.float32),
+                            torch.as_tensor(np.asarray(template.canonical_pose, np.float32)),
+                            torch.as_tensor(np.asarray(template.body_joints, np.float32)),
+                            np.asarray(template.parents))
+    b = t.shape[0]
+    a = (w @ t.reshape(b, 24, 16)).reshape(b, -1, 4, 4)
+    rot, trn = a[..., :3, :3], a[..., :3, 3]
+    out = (rot @ pts[None, :, :, None])[..., 0] + trn + torch.as_tensor(
+        transl, dtype=torch.float32)[:, None]
+    n = (rot @ nrm[None, :, :, None])[..., 0]
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    return out.numpy(), n.numpy()
+
+
+
+class VariantModel:
+    """Something that poses a subject for evaluation: ``pose(pose [72], transl [3]) ->
+    (points [N, 3], normals [N, 3])``. Built by :func:`load_variant_model`."""
+
+    def __init__(self, variant: str, avatar: Any = None, template: Any = None,
+                 index: np.ndarray | None = None) -> None:
+        self.variant = variant
+        self.avatar = avatar
+        self.template = template
+        self.index = index
+
+    def pose(self, pose: np.ndarray, transl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = np.asarray(pose, np.float32).reshape(1, 72)
+        t = np.asarray(transl, np.float32).reshape(1, 3)
+        if self.avatar is not None:
+            pts, nrm = self.avatar.pose(p, t)
+        else:
+            pts, nrm = lbs_pose_points(self.template, self.index, p, t)
+        return pts[0], nrm[0]
+
+
+
+def load_variant_model(report_dir: str | Path, subject_name: str, variant: str,
+                       config: EvalConfig) -> VariantModel:
+    """The trained model of ``variant`` (LBS: FITE's template with as many points as FITE's
+    avatar uses, so point density is the same)."""
+    from fite_core.avatar.features import model_point_index
+    from fite_core.avatar.model import Avatar
+    from fite_core.template.package import ClothedTemplate
+
+    vr = variant_run(report_dir, subject_name, variant)
+    if variant != "LBS":
+        assert vr.avatar_run is not None
+        return VariantModel(variant, avatar=Avatar.load(vr.avatar_run))
+    tpl = ClothedTemplate.load(vr.template)
+    acfg = _avatar_config(config.profile)
+    fite_avatar = variant_run(report_dir, subject_name, "FITE").avatar_run
+    if fite_avatar is not None and (fite_avatar / "config.toml").exists():
+        from fite_core.avatar.train import config_from_run
+
+        acfg = config_from_run(fite_avatar)
+    return VariantModel(variant, template=tpl,
+                        index=model_point_index(tpl, acfg.num_points, acfg.seed))
+
+
+
+def evaluate_model(model: VariantModel, subject: Any, kinds: dict[str, str],
+                   max_frames: int = 0, progress: bool = True, split: str = "test"
+                   ) -> list[dict[str, Any]]:
+    """Per-frame metrics of one model on a subject's frames of ``split``.
+
+    Returns one dict per frame: ``frame``, ``split`` (kind), ``d_cham`` (x 1e5), ``s_cos``,
+    ``uniformity_cv``. ``max_frames`` (per kind, evenly spaced) 0 = all.
+    """
+    from fite_core.eval.metrics import point_metrics, uniformity_cv
+    from fite_core.progress import progress as bar
+
+    paths = subject.frame_paths(split)
+    chosen: list[Path] = []
+    for kind in sorted(set(kinds.values())):
+        ps = [p for p in paths if kinds.get(p.stem) == kind]
+        if max_frames and len(ps) > max_frames:
+            keep = np.linspace(0, len(ps) - 1, max_frames).round().astype(int)
+            ps = [ps[i] for i in sorted(set(keep.tolist()))]
+        chosen.extend(ps)
+    out = []
+    for p in bar(sorted(chosen), f"eval {model.variant} {subject.info.name}",
+                 quiet=not progress):
+        frame = subject.load_frame(p)
+        pts, nrm = model.pose(frame.pose, frame.transl)
+        m = point_metrics(pts, nrm, frame.scan_pc, frame.scan_n)
+        out.append({"frame": p.stem, "split": kinds[p.stem],
+                    "d_cham": m["d_cham"] * D_CHAM_SCALE, "s_cos": m["s_cos"],
+                    "uniformity_cv": uniformity_cv(pts)})
+    return out
+
+
+
+def aggregate_rows(variant: str, outfit: str, per_frame: Iterable[dict[str, Any]]
+                   ) -> list[dict[str, Any]]:
+    """Means per split kind: rows ``{variant, outfit, split, d_cham, s_cos, uniformity_cv,
+    frames}`` (``d_cham`` already x 1e5 in the frame dicts)."""
+    by_kind: dict[str, list[dict[str, Any]]] = {}
+    for r in per_frame:
+        by_kind.setdefault(r["split"], []).append(r)
+    rows = []
+    for kind in sorted(by_kind, key=lambda k: (SPLIT_KINDS + (k,)).index(k)):
+        rs = by_kind[kind]
+        rows.append({"variant": variant, "outfit": outfit, "split": kind,
+                     "d_cham": float(np.mean([r["d_cham"] for r in rs])),
+                     "s_cos": float(np.mean([r["s_cos"] for r in rs])),
+                     "uniformity_cv": float(np.mean([r["uniformity_cv"] for r in rs])),
+                     "frames": len(rs)})
+    return rows
+
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+def outfit_labels(subjects: Sequence[Any]) -> list[str]:
+    """Column labels: each subject's outfit, or its name when outfits repeat or are empty."""
+    outs = [s.info.outfit or s.info.name for s in subjects]
+    if len(set(outs)) != len(outs):
+        outs = [s.info.name for s in subjects]
+    return outs
+
+
+
+def check_report_config(out_dir: Path, config: EvalConfig) -> None:
+    """Refuse to reuse a report folder whose runs were trained with other settings (its
+    ``eval.toml`` names another profile, field resolution or seed)."""
+    path = out_dir / "eval.toml"
+    if not path.exists():
+        return
+    old = read_toml(path)
+    for key in ("profile", "field_resolution", "seed"):
+        if key in old and old[key] != getattr(config, key):
+            raise FiteError("the report folder holds runs made with other settings (use "
+                            "another --out)", path=path, field=key, expected=repr(old[key]),
+                            found=repr(getattr(config, key)))
+
+
+
+def run_evaluation(subject_dirs: Sequence[str | Path], out_dir: str | Path, config: EvalConfig,
+                   command: str = "", progress: bool = True) -> dict[str, Any]:
+    """Train what is missing, evaluate every (subject, variant) and write the report.
+
+    Returns ``{"rows", "paths", "timings", "splits"}``.
+    """
+    from fite_core.data.subject import open_subject
+    from fite_core.progress import progress as bar
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    subjects = [open_subject(d) for d in subject_dirs]
+    names = [s.info.name for s in subjects]
+    if len(set(names)) != len(names):
+        raise FiteError("two subjects share a name", field="--subjects",
+                        expected="distinct subject.toml names", found=str(names))
+    variants = list(config.variants)
+    check_report_config(out, config)
+    save_config(config, out / "eval.toml")
+    labels = outfit_labels(subjects)
+    timings: dict[str, float] = {}
+    split_sources: dict[str, str] = {}
+    jobs = [(s, v) for s in subjects for v in variants]
+    for subj, variant in bar(jobs, "eval: training", quiet=not progress):
+        t0 = time.perf_counter()
+        prepare_avatar(subj.root, variant, out, config, progress)
+        timings[f"{subj.info.name}/{variant}/train_s"] = round(time.perf_counter() - t0, 2)
+    rows: list[dict[str, Any]] = []
+    per_frame: dict[str, list[dict[str, Any]]] = {}
+    for subj, label in zip(subjects, labels, strict=True):
+        kinds, source = frame_kinds(subj, config.split)
+        split_sources[subj.info.name] = source
+        if not kinds:
+            raise FiteError("no frames to evaluate", path=subj.root / config.split,
+                            expected="*.npz frames", found="none")
+        for variant in variants:
+            t0 = time.perf_counter()
+            model = load_variant_model(out, subj.info.name, variant, config)
+            frames = evaluate_model(model, subj, kinds, config.max_frames, progress,
+                                    config.split)
+            timings[f"{subj.info.name}/{variant}/eval_s"] = round(time.perf_counter() - t0, 2)
+            per_frame[f"{subj.info.name}/{variant}"] = frames
+            rows.extend(aggregate_rows(variant, label, frames))
+    curves: dict[str, dict[str, Path]] = {"Stage one (implicit template)": {},
+                                          "Stage two (point avatar)": {}}
+    for subj, label in zip(subjects, labels, strict=True):
+        for variant in variants:
+            if variant == "LBS":
+                continue
+            vr = variant_run(out, subj.info.name, variant)
+            if vr.template_run is not None:
+                curves["Stage one (implicit template)"][f"{label} {variant}"] = \
+                    vr.template_run / "log.jsonl"
+            if vr.avatar_run is not None:
+                curves["Stage two (point avatar)"][f"{label} {variant}"] = \
+                    vr.avatar_run / "log.jsonl"
+    notes = [f"profile `{config.profile}`, split `{config.split}`; frames per cell in "
+             "results.json"]
+    notes += [f"{n}: split kinds from {src}" for n, src in split_sources.items()]
+    if "FITE-LS" in variants:
+        from fite_core.skinning.learned import ls_profile_config
+
+        ls, tcfg = ls_profile_config(config.profile), _template_config(config.profile)
+        notes.append(f"FITE-LS: stage one for {ls.steps or tcfg.steps} steps of "
+                     f"{ls.points_per_frame or tcfg.points_per_frame} points per frame, "
+                     "re-searching correspondences under the learned field every step; "
+                     f"FITE and FITE-NS: {tcfg.steps} steps of {tcfg.points_per_frame} points "
+                     "with correspondences searched once (training times: each run's log.jsonl)")
+    if "LBS" in variants:
+        notes.append("LBS: FITE's template points (as many as FITE's avatar uses) posed by "
+                     "their skinning weights, no stage two")
+    extra = {"profile": config.profile, "split_sources": split_sources, "timings": timings,
+             "notes": notes, "per_frame": per_frame}
+    paths = write_report(out, rows, command, curves, extra, order=VARIANTS)
+    return {"rows": rows, "paths": paths, "timings": timings, "splits": split_sources}
