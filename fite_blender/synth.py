@@ -34,7 +34,7 @@ from fite_core.data.garments import Garment, GarmentConfig, make_garment
 from fite_core.data.occupancy import outer_surface_samples
 from fite_core.data.subject import ScanFrame, SubjectInfo, write_frame
 from fite_core.errors import FiteError
-from fite_core.fileio import save_config, save_npz_atomic, to_toml, write_text_atomic
+from fite_core.fileio import save_config, save_npz_atomic, toml_text, write_text_atomic
 from fite_core.motion.builtin import procedural_motion
 from fite_core.motion.files import load_motion
 from fite_core.motion.sequence import PoseSequence, warmup
@@ -479,7 +479,7 @@ def generate_subject(out: str | Path, cfg: SynthConfig, progress: Callable | Non
         frame_names=np.array(frame_names), frame_motion=np.array(frame_motion),
         frame_split=np.array(frame_split), body_vertex_count=np.array(nb),
         body_face_count=np.array(len(body_faces)))
-    write_text_atomic(out / SPLITS_FILE, to_toml(
+    write_text_atomic(out / SPLITS_FILE, toml_text(
         {"holdout_motions": sorted(holdout), "interp_every": cfg.interp_every,
          **{k: v for k, v in splits.items()}}))
     timing = {
@@ -492,7 +492,7 @@ def generate_subject(out: str | Path, cfg: SynthConfig, progress: Callable | Non
         "warmup_s_per_frame": round(t_warm / max(n_warm, 1), 4),
         "total_s": round(time.perf_counter() - t0, 2),
     }
-    write_text_atomic(out / TIMING_FILE, to_toml(timing))
+    write_text_atomic(out / TIMING_FILE, toml_text(timing))
     return timing
 
 

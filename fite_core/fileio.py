@@ -7,6 +7,7 @@ import io
 import os
 import tempfile
 import tomllib
+import typing
 import zipfile
 import zlib
 from collections.abc import Iterator
@@ -15,6 +16,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
+import tomli_w
 
 from fite_core.errors import FiteError
 
@@ -139,54 +141,38 @@ def require_array(
 # ---------------------------------------------------------------- TOML configs
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(v)
-    if isinstance(v, str | Path):
-        s = str(v).replace("\\", "\\\\").replace('"', '\\"')
-        return f'"{s}"'
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+def _plain(value: Any) -> Any:
+    """A config value as TOML can hold it: paths as text, tuples as lists, None left out of
+    tables (TOML has no null), nested dataclasses as tables."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        value = dataclasses.asdict(value)
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
 
 
-def to_toml(data: dict[str, Any]) -> str:
-    """Serialise a nested dict of scalars/lists (None values are left out) to TOML text."""
-    lines: list[str] = []
-    tables: list[tuple[str, dict]] = []
-    for k, v in data.items():
-        if v is None:
-            continue
-        if isinstance(v, dict):
-            tables.append((k, v))
-        else:
-            lines.append(f"{k} = {_toml_value(v)}")
+def toml_text(data: Any) -> str:
+    """TOML text of a dict or a dataclass (nested dataclasses and dicts become tables)."""
+    try:
+        return tomli_w.dumps(_plain(data))
+    except TypeError as exc:
+        raise FiteError("cannot write this value to TOML", found=str(exc)) from exc
 
-    def emit(prefix: str, table: dict) -> None:
-        lines.append("")
-        lines.append(f"[{prefix}]")
-        sub = []
-        for k, v in table.items():
-            if v is None:
-                continue
-            if isinstance(v, dict):
-                sub.append((f"{prefix}.{k}", v))
-            else:
-                lines.append(f"{k} = {_toml_value(v)}")
-        for p, t in sub:
-            emit(p, t)
 
-    for k, t in tables:
-        emit(k, t)
-    return "\n".join(lines).strip() + "\n"
+def write_toml(path: str | Path, data: Any) -> None:
+    """Write a dict or dataclass as TOML, atomically (see :func:`toml_text`)."""
+    write_text_atomic(path, toml_text(data))
 
 
 def save_config(obj: Any, path: str | Path) -> None:
-    """Write a dataclass (or dict) as TOML, atomically."""
-    data = dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else dict(obj)
-    write_text_atomic(path, to_toml(data))
+    """Write a (nested) dataclass config, or a dict, as TOML beside an artefact, atomically."""
+    write_toml(path, obj)
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
@@ -199,20 +185,42 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise FiteError("not valid TOML", path=path, found=str(exc)) from exc
 
 
-def config_from_dict(cls: type[T], data: dict[str, Any], path: str | Path | None = None) -> T:
-    """Build dataclass ``cls`` from ``data``; unknown keys are an error naming the key."""
+def config_from_dict(cls: type[T], data: dict[str, Any], path: str | Path | None = None,
+                     _prefix: str = "") -> T:
+    """Build dataclass ``cls`` from ``data``: a field whose type is a dataclass is read from a
+    table (recursively), a list where the default is a tuple becomes a tuple. Unknown keys
+    and a value where a table is expected are errors naming the key."""
+    hints = typing.get_type_hints(cls)
     names = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(data) - set(names))
     if unknown:
-        raise FiteError("unknown config keys", path=path, field=unknown[0],
+        raise FiteError("unknown config keys", path=path, field=_prefix + unknown[0],
                         expected=f"one of {sorted(names)}", found=str(unknown))
     kwargs = {}
     for k, v in data.items():
-        default = getattr(cls, k, None)
-        if isinstance(v, list) and isinstance(default, tuple):
+        sub = hints.get(k)
+        if dataclasses.is_dataclass(sub):
+            if not isinstance(v, dict):
+                raise FiteError("wrong type", path=path, field=_prefix + k,
+                                expected=f"a [{_prefix + k}] table", found=type(v).__name__)
+            v = config_from_dict(sub, v, path, f"{_prefix}{k}.")
+        elif isinstance(v, list) and isinstance(_default_of(names[k]), tuple):
             v = tuple(v)
         kwargs[k] = v
     return cls(**kwargs)
+
+
+def _default_of(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        return f.default_factory()  # type: ignore[misc]
+    return None
+
+
+def config_to_dict(obj: Any) -> dict[str, Any]:
+    """A (nested) dataclass config as plain nested dicts of TOML-ready values."""
+    return _plain(obj)
 
 
 def load_config(cls: type[T], path: str | Path) -> T:

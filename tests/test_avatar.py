@@ -5,7 +5,6 @@ import math
 import numpy as np
 import pytest
 import torch
-from tests.helpers import procedural_body
 
 from fite_core.avatar.config import profile_config
 from fite_core.avatar.decode import SubjectState, decode_points, lbs_template
@@ -27,6 +26,7 @@ from fite_core.geometry.mesh import (
 from fite_core.geometry.ply import read_ply, write_ply
 from fite_core.geometry.pointcache import read_pc2, write_pc2
 from fite_core.template.package import template_from_body
+from tests.helpers import procedural_body
 
 
 def make_subject(root, body, frames=(4, 2), seed=0, offset=0.01):

@@ -10,7 +10,7 @@ from fite_core.data.splits import frame_kinds
 from fite_core.errors import FiteError
 from fite_core.eval.report import results_tables, write_report
 from fite_core.eval.variants import VARIANTS, lbs_pose_points, parse_variants
-from fite_core.fileio import to_toml, write_text_atomic
+from fite_core.fileio import toml_text, write_text_atomic
 
 
 def rows_fixture():
@@ -100,11 +100,11 @@ def test_frame_kinds_sources(tmp_path):
     kinds, src = frame_kinds(subj)
     assert kinds == {"twist_0000": "extrapolation", "walk_0005": "interpolation",
                      "walk_0015": "interpolation"} and "notes" in src
-    write_text_atomic(tmp_path / "splits.toml", to_toml(
+    write_text_atomic(tmp_path / "splits.toml", toml_text(
         {"interpolation": ["walk_0005"], "extrapolation": ["walk_0015", "twist_0000"]}))
     kinds, src = frame_kinds(subj)
     assert kinds["walk_0015"] == "extrapolation" and src.endswith("splits.toml")
-    write_text_atomic(tmp_path / "splits.toml", to_toml({"interpolation": ["walk_0005"]}))
+    write_text_atomic(tmp_path / "splits.toml", toml_text({"interpolation": ["walk_0005"]}))
     with pytest.raises(FiteError, match="splits.toml"):
         frame_kinds(subj)
 

@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
-from tests.helpers import stand_in_body
 
 from fite_core.body.lbs import body_in_canonical_pose, canonical_joints
 from fite_core.data.garments import OUTFITS, GarmentConfig, clip_mesh, make_garment
 from fite_core.errors import FiteError
 from fite_core.geometry.mesh import boundary_vertices, winding_numbers
+from tests.helpers import stand_in_body
 
 
 @pytest.fixture(scope="module")

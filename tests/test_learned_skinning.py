@@ -152,11 +152,10 @@ def test_pretrain_fits_body_weights_and_roundtrip(tmp_path):
 
 def make_toy_subject(root, n_train: int = 2):
     """A procedural body posed with small noise as the 'scans' (numpy only)."""
-    from tests.helpers import procedural_body
-
     from fite_core.body.lbs import pose_body
     from fite_core.data.subject import ScanFrame, SubjectInfo, write_frame, write_subject_info
     from fite_core.geometry.mesh import face_normals, sample_mesh_surface
+    from tests.helpers import procedural_body
 
     body = procedural_body(subdivisions=1)
     body.save_npz(root / "body.npz")

@@ -2,7 +2,6 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from tests.helpers import procedural_body
 
 from fite_core.avatar.posmap import (
     PosmapConfig,
@@ -15,6 +14,7 @@ from fite_core.avatar.posmap import (
 from fite_core.body.lbs import canonical_pose, relative_transforms, skin_points
 from fite_core.errors import FiteError
 from fite_core.template.package import template_from_body
+from tests.helpers import procedural_body
 
 
 @pytest.fixture(scope="module")

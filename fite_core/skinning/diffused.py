@@ -41,7 +41,7 @@ from fite_core.fileio import (
     load_npz_format,
     require_array,
     save_npz_atomic,
-    to_toml,
+    toml_text,
     write_text_atomic,
 )
 from fite_core.skinning.deformer import flatten_points
@@ -288,7 +288,7 @@ class SkinningField:
                 "body_id": self.body_id, "resolution": self.grid.resolution,
                 "origin": list(self.grid.origin), "side": self.grid.side, "storage": storage,
                 "meta": {k: v for k, v in self.meta.items() if v is not None}}
-        write_text_atomic(path.with_suffix(".toml"), to_toml(info))
+        write_text_atomic(path.with_suffix(".toml"), toml_text(info))
 
     @classmethod
     def load(cls, path: str | Path, body: BodyModel | None = None) -> SkinningField:

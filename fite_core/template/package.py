@@ -20,7 +20,7 @@ from fite_core.fileio import (
     read_toml,
     require_array,
     save_npz_atomic,
-    to_toml,
+    toml_text,
     write_text_atomic,
 )
 from fite_core.geometry.mesh import face_normals, sample_mesh_surface
@@ -89,7 +89,7 @@ class ClothedTemplate:
         info = {"format": TEMPLATE_FORMAT, "body_id": self.body_id, "field_id": self.field_id,
                 "points": self.num_points, "mesh_vertices": int(len(self.mesh_vertices)),
                 "mesh_faces": int(len(self.mesh_faces)), "meta": self.meta}
-        write_text_atomic(path.with_suffix(".toml"), to_toml(info))
+        write_text_atomic(path.with_suffix(".toml"), toml_text(info))
 
     @classmethod
     def load(cls, path: str | Path) -> ClothedTemplate:
