@@ -218,6 +218,22 @@ def _default_of(f: dataclasses.Field) -> Any:
     return None
 
 
+def updated_config(config: T, overrides: dict[str, Any]) -> T:
+    """A copy of dataclass ``config`` with ``overrides``; a dict given for a nested dataclass
+    field updates that part (recursively). Unknown keys are an error naming the key."""
+    names = {f.name for f in dataclasses.fields(config)}  # type: ignore[arg-type]
+    changes: dict[str, Any] = {}
+    for key, value in overrides.items():
+        if key not in names:
+            raise FiteError("unknown config key", field=key, expected=f"one of {sorted(names)}",
+                            found=repr(key))
+        current = getattr(config, key)
+        if isinstance(value, dict) and dataclasses.is_dataclass(current):
+            value = updated_config(current, value)
+        changes[key] = value
+    return dataclasses.replace(config, **changes)  # type: ignore[type-var]
+
+
 def config_to_dict(obj: Any) -> dict[str, Any]:
     """A (nested) dataclass config as plain nested dicts of TOML-ready values."""
     return _plain(obj)

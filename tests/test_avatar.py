@@ -64,9 +64,10 @@ def test_run_folder_layout(setup):
     ck = torch.load(run / "checkpoint.pt", weights_only=True)
     assert ck["step"] == setup["cfg"].steps
     lines = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in lines[:-1]] == list(range(1, setup["cfg"].steps + 1))
-    assert all({"step", "total", "loss", "time"} <= set(r) for r in lines[:-1])
-    assert lines[-1]["event"] == "done"
+    assert lines[0]["event"] == "start" and lines[-1]["event"] == "done"
+    steps = lines[1:-1]
+    assert [r["step"] for r in steps] == list(range(1, setup["cfg"].steps + 1))
+    assert all({"step", "total", "loss", "time", "epoch", "lambda_n"} <= set(r) for r in steps)
 
 
 def test_outputs_reproducible_for_a_seed(setup, tmp_path):
@@ -96,7 +97,9 @@ def test_resume_equals_uninterrupted_run(setup, tmp_path):
     assert torch.equal(a["features"][0], b["features"][0])
     la = [json.loads(x) for x in (setup["run"] / "log.jsonl").read_text().splitlines()]
     lb = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
-    assert [r.get("loss") for r in la] == [r.get("loss") for r in lb]
+    assert [r["event"] for r in lb if "event" in r] == ["start", "resume", "done"]
+    assert [r.get("loss") for r in la if r.get("event") != "resume"] == \
+        [r.get("loss") for r in lb if r.get("event") != "resume"]
     # another configuration in the same folder is refused
     with pytest.raises(FiteError, match="another configuration"):
         train_avatar([setup["subj"]], [setup["tpl"]], out, profile_config("tiny", seed=3),

@@ -206,7 +206,7 @@ def test_subject_errors_are_clear(tmp_path, body, field):
     train_template(subj3, tmp_path / "r3", _tiny(steps=2, eval_frames=0), field=field,
                    progress=False)
     with pytest.raises(FiteError, match="another configuration"):
-        train_template(subj3, tmp_path / "r3", _tiny(steps=2, width=16, eval_frames=0),
+        train_template(subj3, tmp_path / "r3", _tiny(steps=2, network={"width": 16}, eval_frames=0),
                        field=field, progress=False)
 
 

@@ -182,8 +182,9 @@ def test_train_template_ls_updates_the_field_through_correspondences(tmp_path):
 
     subj = tmp_path / "subj"
     body = make_toy_subject(subj)
-    cfg = profile_config("tiny", steps=3, points_per_frame=48, n_surface=80, n_focus=0,
-                         eval_frames=0, low_res=32, high_res=32, n_points=200)
+    cfg = profile_config("tiny", steps=3, points_per_frame=48,
+                         samples={"n_surface": 80, "n_focus": 0}, eval_frames=0,
+                         extract={"low_res": 32, "high_res": 32, "n_points": 200})
     # no pretraining and no body term: any change of the field comes from the occupancy loss
     # through the implicit correspondence gradient
     ls = ls_profile_config("tiny", pretrain_steps=0, lambda_body=0.0, lr=1e-2)

@@ -25,7 +25,7 @@ import torch
 from fite_core.avatar.config import CORRECTION_SCALE, OFFSET_SCALE
 from fite_core.avatar.networks import AvatarNets
 from fite_core.avatar.posmap import PosmapConfig, PosmapRenderer
-from fite_core.body.lbs import relative_transforms
+from fite_core.body.lbs import pose_points, relative_transforms
 from fite_core.errors import FiteError
 from fite_core.geometry.rotations import rotate
 from fite_core.template.package import ClothedTemplate
@@ -133,13 +133,10 @@ def decode_points(
 def lbs_template(subject: SubjectState, poses: torch.Tensor, transl: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """The LBS-posed template points alone (the baseline): ``(points, normals) [B,N,3]``."""
-    b, n = poses.shape[0], subject.num_points
-    t = subject.transforms(poses)
-    a = (subject.weights @ t.reshape(b, 24, 16)).reshape(b, n, 4, 4)
-    rot, trn = a[..., :3, :3], a[..., :3, 3]
-    pts = rotate(rot, subject.points[None]) + trn + transl[:, None]
-    nrm = rotate(rot, subject.normals[None])
-    return pts, nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    pts, nrm = pose_points(subject.points, subject.weights, subject.transforms(poses), transl,
+                           subject.normals)
+    assert nrm is not None
+    return pts, nrm
 
 
 

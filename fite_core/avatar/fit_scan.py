@@ -16,6 +16,7 @@ from fite_core.avatar.train import finish_run, open_run, run_training
 from fite_core.data.subject import load_subject_frames
 from fite_core.device import resolve_device
 from fite_core.fileio import load_config
+from fite_core.runs import CHECKPOINT_FILE, CONFIG_FILE, RunFolder
 
 
 def fit_scan(
@@ -31,25 +32,27 @@ def fit_scan(
     from the trained model (kNN k=16 inverse distance from each subject's points, averaged
     over subjects), then only the features are optimised against the new scans."""
     avatar_run = Path(avatar_run)
-    config = load_config(AvatarConfig, avatar_run / "config.toml")
+    config = load_config(AvatarConfig, avatar_run / CONFIG_FILE)
     if steps is not None:
         config = dataclasses.replace(config, steps=int(steps))
     dev = resolve_device(device)
-    ck = load_checkpoint(avatar_run / "checkpoint.pt")
+    ck = load_checkpoint(avatar_run / CHECKPOINT_FILE)
     nets, states, feats = build_from_checkpoint(avatar_run, config, ck, dev)
     tpl_path = Path(template) if template is not None else avatar_run / ck["subjects"][0][
         "template"]
-    data = [load_subject_frames(scans, "train")]
-    subjects = [{"name": data[0].name, "root": str(Path(scans).resolve())}]
-    out = Path(out)
-    fresh = not (out / "checkpoint.pt").exists()
-    trainer = open_run(out, config, subjects, [tpl_path], dev, False, True)
-    if fresh:
-        trainer.nets.load_state_dict(nets.state_dict())
-        dst = trainer.states[0].points_np
-        init = np.mean([idw_features(st.points_np, f.cpu().numpy(), dst, k=16)
-                        for st, f in zip(states, feats, strict=True)], axis=0)
-        with torch.no_grad():
-            trainer.features[0].copy_(torch.as_tensor(init, device=dev))
-        trainer.make_optimizer()
-    return finish_run(out, run_training(trainer, data, None, progress), data, device)
+    run = RunFolder(out)
+    with run.lock():
+        data = [load_subject_frames(scans, "train")]
+        subjects = [{"name": data[0].name, "root": str(Path(scans).resolve())}]
+        trainer, resumed = open_run(run, config, subjects, [tpl_path], dev, False, True)
+        if resumed is None:
+            trainer.nets.load_state_dict(nets.state_dict())
+            dst = trainer.states[0].points_np
+            init = np.mean([idw_features(st.points_np, f.cpu().numpy(), dst, k=16)
+                            for st, f in zip(states, feats, strict=True)], axis=0)
+            with torch.no_grad():
+                trainer.features[0].copy_(torch.as_tensor(init, device=dev))
+            trainer.make_optimizer()
+        result = run_training(run, trainer, data, None, progress)
+        finish_run(run, result, data, device)
+    return result.record

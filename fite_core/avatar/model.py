@@ -34,6 +34,7 @@ from fite_core.device import resolve_device
 from fite_core.errors import FiteError
 from fite_core.fileio import load_config
 from fite_core.geometry.mesh import compact_faces, smooth_vertex_values, smoothing_step
+from fite_core.runs import CHECKPOINT_FILE, CONFIG_FILE, load_checkpoint_file
 from fite_core.template.package import ClothedTemplate
 
 CHECKPOINT_FORMAT = "fite-avatar-1"
@@ -75,10 +76,14 @@ class Avatar:
         ``mesh_mask.npz`` when there, unless ``mesh_mask`` is False:
         :mod:`fite_core.avatar_mesh`)."""
         run_dir = Path(run_dir)
-        ck_path = run_dir / "checkpoint.pt"
+        if not run_dir.is_dir():
+            raise FiteError("avatar run folder not found", path=run_dir,
+                            expected="a stage-two run folder (config.toml, checkpoint.pt)")
+        ck_path = run_dir / CHECKPOINT_FILE
         if not ck_path.exists():
-            raise FiteError("no checkpoint in the run folder", path=ck_path)
-        config = load_config(AvatarConfig, run_dir / "config.toml")
+            raise FiteError("no checkpoint in the run folder (train it first, or pick the "
+                            "folder that holds checkpoint.pt)", path=ck_path)
+        config = load_config(AvatarConfig, run_dir / CONFIG_FILE)
         dev = resolve_device(device)
         ck = load_checkpoint(ck_path)
         nets, states, feats = build_from_checkpoint(run_dir, config, ck, dev)
@@ -214,19 +219,8 @@ class Avatar:
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Read a checkpoint with ``weights_only=True``; FiteError when it is not one of ours."""
-    path = Path(path)
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is a user error here
-        raise FiteError("not a readable checkpoint", path=path, expected="torch checkpoint",
-                        found=f"{type(exc).__name__}: {exc}") from exc
-    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
-        raise FiteError("not an avatar checkpoint", path=path, field="format",
-                        expected=CHECKPOINT_FORMAT,
-                        found=str(ck.get("format") if isinstance(ck, dict) else type(ck)))
-    return ck
-
+    """A stage-two checkpoint (``weights_only``); a :class:`FiteError` when it is not one."""
+    return load_checkpoint_file(path, CHECKPOINT_FORMAT)
 
 
 def build_from_checkpoint(run_dir: Path, config: AvatarConfig, ck: dict[str, Any],

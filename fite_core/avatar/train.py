@@ -1,12 +1,9 @@
-"""Stage-two training (paper A.4), novel-scan fitting (A.6) and evaluation.
+"""Stage-two training (paper A.4) into a run folder.
 
-Losses per frame (model points ``x`` with normals ``n``; scan points ``s`` with normals
-``m``; nearest pairs found without gradient (k-d tree on CPU, chunked distances on CUDA),
-gradients through the chosen pairs):
-
-    L = lambda_p (mean_s |s - x(s)|^2 + mean_x ((x - s(x)) . m(x))^2)
-      + lambda_n mean_x |n - m(x)|_1 + lambda_c mean |0.005 C(z)|^2
-      + lambda_r mean |0.01 r|^2 + lambda_g mean z^2
+Losses per frame (:mod:`fite_core.avatar.losses`); the run folder (:mod:`fite_core.runs`):
+``config.toml`` (:class:`~fite_core.avatar.config.AvatarConfig`), ``checkpoint.pt``,
+``log.jsonl``, ``templates/`` (the templates trained on, copied) and, once trained,
+``mesh_mask.npz`` + ``.toml`` (:mod:`fite_core.avatar.mesh_mask`).
 
 Every random choice of step ``k`` (batch order, scan subsets) derives from ``(seed, k)``, so a
 run resumed from its checkpoint reproduces the uninterrupted run exactly.
@@ -15,8 +12,6 @@ run resumed from its checkpoint reproduces the uninterrupted run exactly.
 from __future__ import annotations
 
 import dataclasses
-import json
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -28,18 +23,25 @@ from fite_core.avatar.config import AvatarConfig
 from fite_core.avatar.decode import SubjectState, decode_points
 from fite_core.avatar.features import model_point_index
 from fite_core.avatar.losses import batch_loss, lambda_n_at, lr_factor
-from fite_core.avatar.mesh_mask import MeshMaskConfig, fit_face_mask, save_mesh_masks
-from fite_core.avatar.model import CHECKPOINT_FORMAT, load_checkpoint
+from fite_core.avatar.mesh_mask import (
+    MESH_MASK_FILE,
+    MeshMaskConfig,
+    fit_face_mask,
+    save_mesh_masks,
+)
+from fite_core.avatar.model import CHECKPOINT_FORMAT, Avatar
 from fite_core.avatar.networks import GEOM_CHANNELS, make_nets
 from fite_core.avatar.posmap import PosmapConfig
 from fite_core.data.subject import SubjectFrames, load_subject_frames
 from fite_core.device import resolve_device
 from fite_core.errors import FiteError
-from fite_core.fileio import atomic_path, load_config, save_config
-from fite_core.runs import read_log_upto
+from fite_core.fileio import load_config, save_config
+from fite_core.runs import LoopResult, RunFolder, run_loop
 from fite_core.template.package import ClothedTemplate
 
-# ------------------------------------------------------------------- schedule
+RESUME_FREE: tuple[str, ...] = ("checkpoint_every", "log_every")
+"""Stage-two config keys a resumed run may change (bookkeeping only: the schedule depends on
+every other key)."""
 
 
 def epoch_batches(sizes: list[int], batch: int, seed: int, epoch: int
@@ -54,42 +56,14 @@ def epoch_batches(sizes: list[int], batch: int, seed: int, epoch: int
     return [out[i] for i in order]
 
 
-
 def batches_per_epoch(sizes: list[int], batch: int) -> int:
     return sum(-(-n // batch) for n in sizes)
-
 
 
 def total_steps(config: AvatarConfig, sizes: list[int]) -> int:
     if config.steps > 0:
         return int(config.steps)
     return int(config.epochs) * batches_per_epoch(sizes, config.batch_size)
-
-
-
-# ------------------------------------------------------------------- run folder
-
-
-def _log(path: Path, record: dict[str, Any]) -> None:
-    with open(path, "a", encoding="utf-8") as fh:
-        fh.write(json.dumps(record) + "\n")
-
-
-
-def _trim_log(path: Path, step: int) -> None:
-    """Drop log lines written after the checkpoint being resumed from."""
-    if not path.exists():
-        return
-    keep = read_log_upto(path, step)
-    with atomic_path(path) as tmp:
-        tmp.write_text("".join(x + "\n" for x in keep), "utf-8")
-
-
-
-def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
-
 
 
 class Trainer:
@@ -119,6 +93,7 @@ class Trainer:
         self.elapsed = 0.0
 
     def make_optimizer(self) -> None:
+        """Adam over the features (and the networks when they train)."""
         groups = [{"params": list(self.features.parameters()), "lr": self.config.lr_feat}]
         if self.train_networks:
             groups.insert(0, {"params": list(self.nets.parameters()), "lr": self.config.lr_net})
@@ -129,6 +104,7 @@ class Trainer:
         self.optim = torch.optim.Adam(groups)
 
     def state_dict(self) -> dict[str, Any]:
+        """The checkpoint: everything to resume, and what :class:`Avatar` loads."""
         return {
             "format": CHECKPOINT_FORMAT, "step": self.step, "elapsed": self.elapsed,
             "config": dataclasses.asdict(self.config), "subjects": self.subjects,
@@ -139,6 +115,7 @@ class Trainer:
         }
 
     def load_state(self, ck: dict[str, Any]) -> None:
+        """Continue from checkpoint ``ck``."""
         self.nets.load_state_dict(ck["nets"])
         with torch.no_grad():
             for f, g in zip(self.features, ck["features"], strict=True):
@@ -153,6 +130,8 @@ class Trainer:
 
     def train_step(self, data: list[SubjectFrames], s: int, frames: np.ndarray, total: int
                    ) -> dict[str, float]:
+        """One step on subject ``s``'s ``frames`` of ``total``; returns the loss and its
+        terms."""
         cfg = self.config
         rng = np.random.default_rng([cfg.seed, 2, self.step])
         d = data[s]
@@ -179,11 +158,12 @@ class Trainer:
         loss.backward()
         self.optim.step()
         self.step += 1
-        return {"loss": loss.item(), **parts, "lambda_n": lam_n}
+        return {"loss": loss.item(), **parts}
 
 
-
-def _copy_templates(run_dir: Path, template_paths: list[Path], names: list[str]) -> list[str]:
+def copy_templates(run_dir: Path, template_paths: list[Path], names: list[str]) -> list[str]:
+    """Copy each subject's template into ``RUN/templates/`` (a run is self-contained);
+    returns the paths relative to the run."""
     rel = []
     (run_dir / "templates").mkdir(parents=True, exist_ok=True)
     for i, (p, name) in enumerate(zip(template_paths, names, strict=True)):
@@ -196,78 +176,56 @@ def _copy_templates(run_dir: Path, template_paths: list[Path], names: list[str])
 
 
 
-def run_training(
-    trainer: Trainer,
-    data: list[SubjectFrames],
-    stop_after: int | None = None,
-    progress: bool = True,
-) -> dict[str, Any]:
-    """Train from ``trainer.step`` to the end (or to ``stop_after`` steps), checkpointing and
-    logging into the run folder. Returns the final log record."""
-    from fite_core.progress import progress as bar
 
+def open_run(run: RunFolder, config: AvatarConfig, subjects: list[dict[str, str]],
+             template_paths: list[Path], device: torch.device, train_networks: bool,
+             resume: bool) -> tuple[Trainer, dict[str, Any] | None]:
+    """A :class:`Trainer` for ``run`` and the checkpoint it continues from (None: a new run,
+    or ``resume`` False). A checkpoint of another configuration is an error."""
+    ck = run.load_checkpoint(CHECKPOINT_FORMAT) if resume else None
+    if ck is not None:
+        run.check_resume(ck.get("config", {}), dataclasses.asdict(config), RESUME_FREE)
+    run.path.mkdir(parents=True, exist_ok=True)
+    rel = copy_templates(run.path, template_paths, [s["name"] for s in subjects])
+    for s, r in zip(subjects, rel, strict=True):
+        s["template"] = r
+    templates = [ClothedTemplate.load(run.path / r) for r in rel]
+    trainer = Trainer(config, run.path, subjects, templates, device, train_networks)
+    if ck is not None:
+        trainer.load_state(ck)
+    save_config(config, run.config_path)
+    return trainer, ck
+
+
+def run_training(run: RunFolder, trainer: Trainer, data: list[SubjectFrames],
+                 stop_after: int | None = None, progress: bool = True) -> LoopResult:
+    """Train from ``trainer.step`` to the end (or to ``stop_after`` steps) with
+    :func:`fite_core.runs.run_loop`."""
     cfg = trainer.config
-    run_dir = trainer.run_dir
     sizes = [d.num_frames for d in data]
     total = total_steps(cfg, sizes)
     per_epoch = batches_per_epoch(sizes, cfg.batch_size)
-    log_path = run_dir / "log.jsonl"
-    ck_path = run_dir / "checkpoint.pt"
-    end = total if stop_after is None else min(total, stop_after)
-    t_start = time.perf_counter() - trainer.elapsed
-    last: dict[str, Any] = {}
     epoch_cache: dict[int, list[tuple[int, np.ndarray]]] = {}
-    for _ in bar(range(trainer.step, end), desc="avatar", total=end - trainer.step,
-                 quiet=not progress):
-        epoch, pos = divmod(trainer.step, per_epoch)
+
+    def step_fn(s: int) -> dict[str, float]:
+        epoch, pos = divmod(s, per_epoch)
         if epoch not in epoch_cache:
-            epoch_cache = {epoch: epoch_batches(sizes, cfg.batch_size, cfg.seed, epoch)}
-        s, frames = epoch_cache[epoch][pos]
-        parts = trainer.train_step(data, s, frames, total)
-        trainer.elapsed = time.perf_counter() - t_start
-        last = {"step": trainer.step, "total": total, "time": round(trainer.elapsed, 3),
-                "epoch": epoch, **{k: float(v) for k, v in parts.items()}}
-        if trainer.step % max(cfg.log_every, 1) == 0 or trainer.step == end:
-            _log(log_path, last)
-        if trainer.step % max(cfg.checkpoint_every, 1) == 0 or trainer.step == end:
-            save_checkpoint(ck_path, trainer.state_dict())
-    if trainer.step >= total:
-        done = {"event": "done", "step": trainer.step, "total": total,
-                "time": round(trainer.elapsed, 3), "loss": last.get("loss")}
-        _log(log_path, done)
-        return done
-    return last
+            epoch_cache.clear()
+            epoch_cache[epoch] = epoch_batches(sizes, cfg.batch_size, cfg.seed, epoch)
+        subject, frames = epoch_cache[epoch][pos]
+        return trainer.train_step(data, subject, frames, total)
 
+    def state_fn(step: int, elapsed: float) -> dict[str, Any]:
+        trainer.elapsed = elapsed
+        return trainer.state_dict()
 
+    def log_extra(done: int) -> dict[str, Any]:
+        return {"epoch": (done - 1) // per_epoch, "lambda_n": lambda_n_at(cfg, done - 1, total)}
 
-def open_run(run_dir: Path, config: AvatarConfig, subjects: list[dict[str, str]],
-              template_paths: list[Path], device: torch.device, train_networks: bool,
-              resume: bool) -> Trainer:
-    ck_path = run_dir / "checkpoint.pt"
-    if resume and ck_path.exists():
-        old = load_config(AvatarConfig, run_dir / "config.toml")
-        if dataclasses.asdict(old) != dataclasses.asdict(config):
-            diff = [k for k, v in dataclasses.asdict(config).items()
-                    if dataclasses.asdict(old)[k] != v]
-            raise FiteError("the run folder was started with another configuration (use a new "
-                            "--out or delete it)", path=run_dir / "config.toml", field=diff[0],
-                            expected=str(getattr(old, diff[0])),
-                            found=str(getattr(config, diff[0])))
-    run_dir.mkdir(parents=True, exist_ok=True)
-    rel = _copy_templates(run_dir, template_paths, [s["name"] for s in subjects])
-    for s, r in zip(subjects, rel, strict=True):
-        s["template"] = r
-    templates = [ClothedTemplate.load(run_dir / r) for r in rel]
-    trainer = Trainer(config, run_dir, subjects, templates, device, train_networks)
-    if resume and ck_path.exists():
-        ck = load_checkpoint(ck_path)
-        trainer.load_state(ck)
-        _trim_log(run_dir / "log.jsonl", trainer.step)
-    else:
-        (run_dir / "log.jsonl").unlink(missing_ok=True)
-    save_config(config, run_dir / "config.toml")
-    return trainer
-
+    return run_loop(run, start=trainer.step, total=total, step_fn=step_fn, state_fn=state_fn,
+                    log_every=cfg.log_every, checkpoint_every=cfg.checkpoint_every,
+                    desc="avatar", elapsed=trainer.elapsed, stop_after=stop_after,
+                    log_extra=log_extra, progress=progress)
 
 
 def train_avatar(
@@ -281,36 +239,35 @@ def train_avatar(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Train a (multi-subject) avatar into the run folder ``out``; resumes when ``out`` holds
-    a checkpoint of the same configuration. One template per subject (or one for all)."""
+    a checkpoint of the same configuration. One template per subject (or one for all).
+    Returns the last log record (the ``done`` record once finished)."""
     if len(template_paths) == 1 and len(subject_dirs) > 1:
         template_paths = list(template_paths) * len(subject_dirs)
     if len(template_paths) != len(subject_dirs):
         raise FiteError("one template per subject", field="--template",
                         expected=f"{len(subject_dirs)} templates", found=str(len(template_paths)))
-    data = [load_subject_frames(d, "train") for d in subject_dirs]
-    subjects = [{"name": d.name, "root": str(Path(p).resolve())}
-                for d, p in zip(data, subject_dirs, strict=True)]
-    trainer = open_run(Path(out), config, subjects, [Path(p) for p in template_paths],
-                        resolve_device(device), True, resume)
-    return finish_run(Path(out), run_training(trainer, data, stop_after, progress), data, device)
+    run = RunFolder(out)
+    with run.lock():
+        data = [load_subject_frames(d, "train") for d in subject_dirs]
+        subjects = [{"name": d.name, "root": str(Path(p).resolve())}
+                    for d, p in zip(data, subject_dirs, strict=True)]
+        trainer, _ = open_run(run, config, subjects, [Path(p) for p in template_paths],
+                              resolve_device(device), True, resume)
+        result = run_training(run, trainer, data, stop_after, progress)
+        finish_run(run, result, data, device)
+    return result.record
 
 
-
-def finish_run(run_dir: Path, last: dict[str, Any], data: list[SubjectFrames],
-               device: str | torch.device | None) -> dict[str, Any]:
-    """After the final step: fit the mesh mask (:mod:`fite_core.avatar_mesh`) unless the run
-    folder has one. ``last`` is :func:`run_training`'s record, returned."""
-    from fite_core.avatar.mesh_mask import MESH_MASK_FILE
-
-    if last.get("event") == "done" and not (run_dir / MESH_MASK_FILE).exists():
-        fit_mesh_masks(run_dir, data, device=device)
-    return last
-
+def finish_run(run: RunFolder, result: LoopResult, data: list[SubjectFrames],
+               device: str | torch.device | None) -> None:
+    """After the final step: fit the mesh mask unless the run folder has one."""
+    if result.done and not (run.path / MESH_MASK_FILE).exists():
+        fit_mesh_masks(run.path, data, device=device)
 
 
 def config_from_run(run: str | Path) -> AvatarConfig:
+    """The :class:`AvatarConfig` saved in a stage-two run folder."""
     return load_config(AvatarConfig, Path(run) / "config.toml")
-
 
 
 def fit_mesh_masks(avatar_run: str | Path, frames: Sequence[Any],
@@ -320,7 +277,6 @@ def fit_mesh_masks(avatar_run: str | Path, frames: Sequence[Any],
     ``frames``: per subject of the run, its training frames (``SubjectFrames``: ``poses
     [T,72]``, ``transl [T,3]``, ``points [T,M,3]``). Returns the masks.
     """
-    from fite_core.avatar.model import Avatar
 
     config = config or MeshMaskConfig()
     first = Avatar.load(avatar_run, device=device, mesh_mask=False)
@@ -341,3 +297,4 @@ def fit_mesh_masks(avatar_run: str | Path, frames: Sequence[Any],
                                    list(skinned)))
     save_mesh_masks(avatar_run, masks, config)
     return masks
+

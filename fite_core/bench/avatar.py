@@ -117,19 +117,14 @@ def bench_animate(points: int = 10000, frames: int = 8, profile: str = "cpu"
     """Per-frame ``Avatar.pose`` (frame by frame, as Blender's frame handler calls it) on
     ``frames`` of the built-in walk, beside LBS of the same template points and the matmul
     rate. The avatar has the ``profile``'s networks with untrained weights (speed only)."""
-    from fite_core.avatar.config import profile_config
-    from fite_core.avatar.decode import SubjectState
     from fite_core.avatar.model import Avatar
-    from fite_core.avatar.networks import GEOM_CHANNELS, make_nets
-    from fite_core.avatar.posmap import PosmapConfig
-    from fite_core.bench.avatar import bench_template
     from fite_core.device import default_device
     from fite_core.eval.variants import lbs_pose_points
     from fite_core.motion.builtin import procedural_motion
 
     dev = default_device()
-    cfg = profile_config(profile)
-    template = bench_template(points)
+    cfg = avatar_profile(profile)
+    template = bench_clothed_template(points)
     torch.manual_seed(0)
     nets = make_nets(cfg).to(dev)
     t0 = time.perf_counter()

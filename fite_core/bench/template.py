@@ -13,6 +13,7 @@ import torch
 from fite_core.bench.reference import matmul_gflops
 from fite_core.body.lbs import body_in_canonical_pose, canonical_to_posed_transforms, pose_body
 from fite_core.body.model import BodyModel
+from fite_core.fileio import updated_config
 from fite_core.template.correspondences import (
     ALL_BONES,
     TRAIN_INIT_BONES,
@@ -69,7 +70,7 @@ def bench_template(field_path: str | Path | None = None, steps: int = 6, threads
         pose[3:] = rng.normal(0, 0.15, 69)
         posed = pose_body(body, pose[None]).vertices[0].numpy()
         pts, _, _ = sample_mesh_surface(posed, body.faces, points, seed=f)
-        pts = pts + rng.normal(0, cfg.sigma, pts.shape).astype(np.float32)
+        pts = pts + rng.normal(0, cfg.samples.sigma, pts.shape).astype(np.float32)
         occ = (winding_numbers(posed, body.faces, pts) > 0.5).astype(np.float32)
         tfs = canonical_to_posed_transforms(body, pose)[0]
         pools.append(FramePool(f"b{f}", torch.as_tensor(pts), torch.as_tensor(occ),
@@ -77,7 +78,7 @@ def bench_template(field_path: str | Path | None = None, steps: int = 6, threads
     for name, bones in (("train_bones", TRAIN_INIT_BONES), ("all_bones", ALL_BONES)):
         p = pools[0]
         t = time.perf_counter()
-        c = search_correspondences(field, p.points, p.tfs, p.transl, bones, cfg.search())
+        c = search_correspondences(field, p.points, p.tfs, p.transl, bones, cfg.search)
         dt = time.perf_counter() - t
         rows.append({"case": f"broyden_{name}", "points": int(len(p.points)),
                      "candidates": len(bones), "seconds": round(dt, 3),
@@ -89,7 +90,7 @@ def bench_template(field_path: str | Path | None = None, steps: int = 6, threads
     cached = []
     for p in pools:
         c = search_correspondences(field, p.points, p.tfs, p.transl, TRAIN_INIT_BONES,
-                                   cfg.search())
+                                   cfg.search)
         cached.append(dataclasses.replace(p, xc=c.xc, valid=c.valid))
     dev = torch.device("cpu")
 
@@ -102,13 +103,14 @@ def bench_template(field_path: str | Path | None = None, steps: int = 6, threads
             train_step(net, opt, pl, run_cfg, s, field, TRAIN_INIT_BONES, dev)
         return n / (time.perf_counter() - t)
 
-    mlp_cfg = dataclasses.replace(cfg, grid_res=0, width=128, depth=6, skip_layer=3)
+    mlp_cfg = updated_config(cfg, {"network": {"grid_res": 0, "width": 128, "depth": 6,
+                                              "skip_layer": 3}})
     rates = {"cached": rate(cfg, cached, steps),
              "per_iteration": rate(cfg, pools, max(1, steps // 2)),
              "mlp_cached": rate(mlp_cfg, cached, steps)}
     rows.append({"case": "train_iterations", "profile": "cpu", "batch_frames": cfg.batch_frames,
-                 "points_per_frame": cfg.points_per_frame, "width": cfg.width,
-                 "depth": cfg.depth, "grid_res": cfg.grid_res,
+                 "points_per_frame": cfg.points_per_frame, "width": cfg.network.width,
+                 "depth": cfg.network.depth, "grid_res": cfg.network.grid_res,
                  "its_per_s_cached": round(rates["cached"], 3),
                  "its_per_s_per_iteration_search": round(rates["per_iteration"], 3),
                  "speedup": round(rates["cached"] / rates["per_iteration"], 2),

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import torch
 
-from fite_core.body.model import BodyModel
+from fite_core.body.model import NUM_JOINTS, BodyModel
 from fite_core.errors import FiteError
 from fite_core.geometry.rotations import axis_angle_to_matrix, rotate
 
@@ -127,6 +127,32 @@ def skin_points(
         out = out + transl.to(out.dtype)[:, None]
     return out
 
+
+
+def pose_points(points: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor,
+                transl: torch.Tensor | None = None, normals: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """LBS of points by their own weights (a template's points, a mesh's vertices).
+
+    Args:
+        points: canonical points ``[N, 3]``; weights: ``[N, 24]``.
+        transforms: per-joint transforms ``[B, 24, 4, 4]`` from the points' pose (e.g.
+            :func:`relative_transforms` from the canonical pose).
+        transl: ``[B, 3]`` added after posing; normals: ``[N, 3]`` rotated with the points.
+
+    Returns: ``(points [B, N, 3], unit normals [B, N, 3] or None)``.
+    """
+    b, n = transforms.shape[0], points.shape[0]
+    blend = (weights.to(transforms.dtype) @ transforms.reshape(b, NUM_JOINTS, 16)
+             ).reshape(b, n, 4, 4)
+    rot, trn = blend[..., :3, :3], blend[..., :3, 3]
+    out = rotate(rot, points.to(rot.dtype)[None]) + trn
+    if transl is not None:
+        out = out + transl.to(out.dtype)[:, None]
+    if normals is None:
+        return out, None
+    nrm = rotate(rot, normals.to(rot.dtype)[None])
+    return out, nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-8)
 
 
 def relative_transforms(

@@ -18,7 +18,7 @@ from fite_core.errors import FiteError
 # Command groups, in the order ``fite --help`` lists them.
 COMMAND_MODULES: tuple[str, ...] = (
     "body", "motion", "skinning", "data", "template", "avatar", "animate", "evaluate",
-    "bench", "demo",
+    "bench",
 )
 
 
@@ -35,7 +35,13 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         importlib.import_module(modname).register(sub)
     for ep in entry_points(group="fite.commands"):
-        ep.load()(sub)
+        try:
+            register_group = ep.load()
+        except ImportError as exc:  # a broken plugin must not take the other commands down
+            print(f"fite: warning: command group {ep.name!r} ({ep.value}) is unavailable: "
+                  f"{exc}", file=sys.stderr)
+            continue
+        register_group(sub)
     return parser
 
 

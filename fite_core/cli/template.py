@@ -79,12 +79,9 @@ def _out(args: argparse.Namespace, rec: dict[str, Any]) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     from fite_core.runs import CONFIG_FILE
-    from fite_core.template.train import (
-        FIELD_CHOICES,
-        load_run_config,
-        profile_config,
-        train_template,
-    )
+    from fite_core.template.config import load_run_config, profile_config
+    from fite_core.template.fields import FIELD_CHOICES
+    from fite_core.template.train import train_template
 
     run = Path(args.out)
     over: dict[str, Any] = {}
@@ -149,9 +146,10 @@ def _eval(args: argparse.Namespace) -> int:
     from fite_core.eval.template import evaluate_template
     from fite_core.runs import CHECKPOINT_FILE
     from fite_core.template.extract import extract_run
+    from fite_core.template.fields import load_or_build_field
     from fite_core.template.package import ClothedTemplate
     from fite_core.template.samples import eval_pools
-    from fite_core.template.train import load_or_build_field, load_trained_network, occupancy_iou
+    from fite_core.template.train import load_trained_network, occupancy_iou
 
     target = Path(args.target)
     subject = open_subject(args.subject)
@@ -162,7 +160,8 @@ def _eval(args: argparse.Namespace) -> int:
         net, cfg, _ = load_trained_network(target)
         body = subject.load_body()
         field, _ = load_or_build_field(body, target, None, progress=False)
-        pools = eval_pools(subject, body, field, cfg, target / "cache",
+        pools = eval_pools(subject, body, field, cfg.search, cfg.samples, cfg.seed,
+                           target / "cache",
                            args.max_frames or 10_000, args.iou_points, args.split)
         rec["iou"] = occupancy_iou(net, pools, torch.device("cpu"))
         tpath = target / "template.npz"

@@ -7,6 +7,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from fite_core.body.lbs import canonical_to_posed_transforms, pose_points
 from fite_core.body.model import BodyModel
 from fite_core.data.subject import select_frames
 from fite_core.errors import FiteError
@@ -20,16 +21,13 @@ def pose_canonical_points(body: BodyModel, points: np.ndarray, normals: np.ndarr
                           ) -> tuple[np.ndarray, np.ndarray]:
     """LBS of canonical points ``[N,3]`` (normals ``[N,3]``, weights ``[N,24]``) to one frame's
     ``pose [72]`` + ``transl [3]``. Returns posed ``(points [N,3], normals [N,3])``."""
-    from fite_core.body.lbs import blend_transforms, canonical_to_posed_transforms
+    def t32(a: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(a, np.float32))
 
-    tfs = canonical_to_posed_transforms(body, pose)
-    t = blend_transforms(torch.as_tensor(weights, dtype=torch.float32), tfs)[0]
-    p = torch.as_tensor(points, dtype=torch.float32)
-    out = (t[:, :3, :3] @ p[..., None])[..., 0] + t[:, :3, 3] + torch.as_tensor(transl)
-    n = (t[:, :3, :3] @ torch.as_tensor(normals, dtype=torch.float32)[..., None])[..., 0]
-    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    return out.numpy(), n.numpy()
-
+    out, n = pose_points(t32(points), t32(weights), canonical_to_posed_transforms(body, pose),
+                         t32(transl).reshape(1, 3), t32(normals))
+    assert n is not None
+    return out[0].numpy(), n[0].numpy()
 
 
 def evaluate_template(tpl: ClothedTemplate, subject: Any, split: str = "test",

@@ -200,7 +200,7 @@ def prepare_template(subject_dir: str | Path, variant: str, report_dir: str | Pa
     if variant == "POP+PPE":
         from fite_core.template.package import template_from_body
 
-        tpl = template_from_body(body, tcfg.n_points, seed=config.seed)
+        tpl = template_from_body(body, tcfg.extract.n_points, seed=config.seed)
         tpl.meta.update({"variant": variant})
         tpl.save(vr.template)
         return vr.template
@@ -265,22 +265,18 @@ def lbs_pose_points(template: Any, index: np.ndarray, poses: np.ndarray, transl:
 
     ``poses [T, 72]``, ``transl [T, 3]`` -> ``(points [T, N, 3], normals [T, N, 3])``.
     """
-    from fite_core.body.lbs import relative_transforms
+    from fite_core.body.lbs import pose_points, relative_transforms
 
-    pts = torch.as_tensor(np.asarray(template.points, np.float32)[index])
-    nrm = torch.as_tensor(np.asarray(template.normals, np.float32)[index])
-    w = torch.as_tensor(np.asarray(template.point_weights, np.float32)[index])
+    def rows(a: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(a, np.float32)[index])
+
     t = relative_transforms(torch.as_tensor(poses, dtype=torch.float32),
                             torch.as_tensor(np.asarray(template.canonical_pose, np.float32)),
                             torch.as_tensor(np.asarray(template.body_joints, np.float32)),
                             np.asarray(template.parents))
-    b = t.shape[0]
-    a = (w @ t.reshape(b, 24, 16)).reshape(b, -1, 4, 4)
-    rot, trn = a[..., :3, :3], a[..., :3, 3]
-    out = (rot @ pts[None, :, :, None])[..., 0] + trn + torch.as_tensor(
-        transl, dtype=torch.float32)[:, None]
-    n = (rot @ nrm[None, :, :, None])[..., 0]
-    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    out, n = pose_points(rows(template.points), rows(template.point_weights), t,
+                         torch.as_tensor(transl, dtype=torch.float32), rows(template.normals))
+    assert n is not None
     return out.numpy(), n.numpy()
 
 

@@ -153,11 +153,6 @@ class PoseSequence:
         tr = self.transl[i0] * (1.0 - frac[:, None]) + self.transl[i1] * frac[:, None]
         return self._with(poses=rot.reshape(n_new, 72), transl=tr, fps=fps)
 
-    def without_root(self) -> PoseSequence:
-        """Root rotation and translation removed (the body articulates in place, facing +Z)."""
-        poses = self.poses.copy()
-        poses[:, :3] = 0.0
-        return self._with(poses=poses, transl=np.zeros_like(self.transl))
 
 
 

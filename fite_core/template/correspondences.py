@@ -72,11 +72,8 @@ class Correspondences:
 def _broyden(field: WeightField, y: torch.Tensor, x0: torch.Tensor, tfs: torch.Tensor,
              cfg: SearchConfig) -> tuple[torch.Tensor, torch.Tensor, int]:
     """Solve ``LBS(x) = y`` for each row; ``y, x0 [M, 3]``. Returns ``(x, residual, steps)``."""
-    tf12 = tfs.reshape(NUM_JOINTS, 16)[:, :12]
-
     def g(x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        b = (field.query(x) @ tf12).reshape(-1, 3, 4)
-        return (b[..., :3] @ x[..., None])[..., 0] + b[..., 3] - target
+        return forward_skin(field, x, tfs) - target
 
     x = x0.clone()
     gx = g(x, y)

@@ -21,6 +21,7 @@ import torch.nn.functional as F
 
 from fite_core.body.lbs import body_in_canonical_pose, canonical_pose
 from fite_core.body.model import BodyModel
+from fite_core.data.subject import open_subject
 from fite_core.errors import FiteError
 from fite_core.geometry.mesh import (
     is_watertight,
@@ -30,8 +31,11 @@ from fite_core.geometry.mesh import (
 )
 from fite_core.geometry.sampling import sample_template_points
 from fite_core.skinning.deformer import WeightField
+from fite_core.template.config import COND_MODES, ExtractConfig
+from fite_core.template.fields import load_or_build_field
 from fite_core.template.network import OccupancyNetwork, pose_condition
 from fite_core.template.package import ClothedTemplate
+from fite_core.template.train import SUBJECT_FILE, load_trained_network
 
 
 @dataclasses.dataclass
@@ -146,29 +150,6 @@ def grid_mesh(grid: GridLevel, level: float = 0.0) -> tuple[np.ndarray, np.ndarr
 # ----------------------------------------------------------------------------- template
 
 
-@dataclasses.dataclass
-class ExtractConfig:
-    """Extraction settings: ``coarse_res`` cells on the first grid, ``low_res`` (template mesh)
-    and ``high_res`` (point sampling) final resolutions (powers of two times ``coarse_res``),
-    ``margin`` metres around the canonical body, ``n_points``, ``cond_mode`` ("mean" of the
-    training poses' conditions or "canonical" pose condition)."""
-
-    coarse_res: int = 32
-    low_res: int = 128
-    high_res: int = 256
-    margin: float = 0.3
-    n_points: int = 50000
-    oversample: int = 4
-    cond_mode: str = "mean"
-    fps_method: str = "blocked"
-    seed: int = 0
-
-
-
-COND_MODES: tuple[str, ...] = ("mean", "canonical", "zero")
-
-
-
 def extraction_condition(mode: str, train_poses: np.ndarray | None) -> torch.Tensor:
     """The pose condition ``[69]`` used at extraction: the mean of the training frames'
     conditions (``mean``), the canonical pose's own (``canonical``: T-pose, legs opened) or all
@@ -199,8 +180,12 @@ def _levels(cfg: ExtractConfig) -> tuple[int, int]:
 
 def extract_template(net: OccupancyNetwork, field: WeightField, body: BodyModel,
                      cfg: ExtractConfig, train_poses: np.ndarray | None = None,
-                     meta: dict[str, Any] | None = None) -> tuple[ClothedTemplate, dict]:
+                     meta: dict[str, Any] | None = None, seed: int = 0
+                     ) -> tuple[ClothedTemplate, dict]:
     """Extract the clothed template of a trained network.
+
+    ``train_poses [T, 72]`` give the ``mean`` condition; ``seed`` the point sampling's. The
+    template's ``meta`` records ``extract`` (the whole :class:`ExtractConfig`) and ``seed``.
 
     Returns ``(template, stats)`` with stats: counts of network evaluations per level
     (against the dense grid's), timings, component counts before the largest is kept.
@@ -242,16 +227,16 @@ def extract_template(net: OccupancyNetwork, field: WeightField, body: BodyModel,
     mv, mf = meshes["low"]
     hv, hf = meshes["high"]
     t1 = time.perf_counter()
-    pts, nrm = sample_template_points(hv, hf, cfg.n_points, cfg.oversample, cfg.seed,
+    pts, nrm = sample_template_points(hv, hf, cfg.n_points, cfg.oversample, seed,
                                       cfg.fps_method)
     stats["fps_s"] = time.perf_counter() - t1
     with torch.no_grad():
         mw = field.query(torch.as_tensor(mv).to(dev)).cpu().numpy()
         pw = field.query(torch.as_tensor(pts).to(dev)).cpu().numpy()
     info = dict(meta or {})
-    info.update({"source": "implicit template", "cond_mode": cfg.cond_mode,
-                 "low_res": cfg.low_res, "high_res": cfg.high_res,
-                 "high_vertices": int(len(hv)), "high_faces": int(len(hf))})
+    info.update({"source": "implicit template", "extract": dataclasses.asdict(cfg),
+                 "seed": int(seed), "high_vertices": int(len(hv)),
+                 "high_faces": int(len(hf))})
     tpl = ClothedTemplate(
         mesh_vertices=mv.astype(np.float32), mesh_faces=mf.astype(np.int64),
         mesh_weights=mw.astype(np.float32), points=pts, normals=nrm,
@@ -280,13 +265,11 @@ def template_info(tpl: ClothedTemplate) -> dict[str, Any]:
 def extract_run(run_dir: str | Path, out: str | Path, n_points: int | None = None,
                 field: WeightField | None = None, cond_mode: str | None = None
                 ) -> tuple[ClothedTemplate, dict]:
-    """Extract ``RUN``'s template into ``out`` (a ``ClothedTemplate`` .npz + .toml)."""
-    from fite_core.data.subject import open_subject
-    from fite_core.template.train import load_or_build_field, load_trained_network
-
+    """Extract ``RUN``'s template into ``out`` (a ``ClothedTemplate`` .npz + .toml) with the
+    run's ``extract`` settings; ``n_points`` and ``cond_mode`` override them."""
     run = Path(run_dir)
     net, cfg, ckpt = load_trained_network(run)
-    sub_file = run / "subject.txt"
+    sub_file = run / SUBJECT_FILE
     if not sub_file.exists():
         raise FiteError("the run folder does not say its subject", path=sub_file)
     subject = open_subject(sub_file.read_text("utf-8").strip())
@@ -295,11 +278,10 @@ def extract_run(run_dir: str | Path, out: str | Path, n_points: int | None = Non
         field, _ = load_or_build_field(body, run, None, progress=False)
     poses = np.stack([subject.load_frame(p).pose for p in subject.frame_paths("train")]) \
         if subject.frame_paths("train") else None
-    ecfg = ExtractConfig(coarse_res=cfg.coarse_res, low_res=cfg.low_res, high_res=cfg.high_res,
-                         n_points=int(n_points or cfg.n_points),
-                         cond_mode=cond_mode or cfg.cond_mode, seed=cfg.seed)
+    ecfg = dataclasses.replace(cfg.extract, n_points=int(n_points or cfg.extract.n_points),
+                               cond_mode=cond_mode or cfg.extract.cond_mode)
     tpl, stats = extract_template(net, field, body, ecfg, poses,
                                   meta={"run": str(run.resolve()), "step": int(ckpt["step"]),
-                                        "profile": cfg.profile})
+                                        "profile": cfg.profile}, seed=cfg.seed)
     tpl.save(out)
     return tpl, stats

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import time
 import zlib
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
@@ -17,18 +18,17 @@ from fite_core.body.lbs import (
     pose_body,
 )
 from fite_core.body.model import BodyModel
+from fite_core.data.occupancy import OccupancySampleConfig, occupancy_samples
 from fite_core.data.subject import select_frames
 from fite_core.errors import FiteError
 from fite_core.fileio import load_npz, require_array, save_npz_atomic
 from fite_core.skinning.deformer import WeightField
 from fite_core.template.correspondences import (
     ALL_BONES,
+    SearchConfig,
     search_correspondences,
 )
 from fite_core.template.network import pose_condition
-
-if TYPE_CHECKING:
-    from fite_core.template.train import TemplateTrainConfig
 
 HAND_JOINTS: tuple[int, ...] = (20, 21, 22, 23)
 """L/R wrist and L/R hand: the body region whose skinning weights define "the hands"."""
@@ -91,15 +91,22 @@ def frame_seed(name: str, offset: int = 0) -> int:
 
 
 def build_frame_pool(subject: Any, path: Path, index: int, body: BodyModel, field: WeightField,
-                     cfg: TemplateTrainConfig, cache_dir: Path, init_bones: tuple,
-                     n_draws: int, sample_cfg: Any, search: bool = True,
+                     search_cfg: SearchConfig, seed: int, cache_dir: Path, init_bones: tuple,
+                     n_draws: int, sample_cfg: OccupancySampleConfig, search: bool = True,
                      drop_invalid: bool = True) -> tuple[FramePool, dict[str, float]]:
-    """Samples (and correspondences) of one frame, from ``cache_dir`` when present."""
+    """Samples (and, with ``search``, correspondences) of one frame, from ``cache_dir`` when
+    present.
+
+    ``n_draws`` draws of ``sample_cfg`` seeded from ``seed`` and the frame's name; Broyden
+    (``search_cfg``) from ``init_bones``; points with no valid candidate are dropped when
+    ``drop_invalid``. The cache file's name hashes everything the result depends on.
+    """
     frame = subject.load_frame(path)
     index = frame_seed(path.name, index)
-    key = hashlib.sha1(f"{cfg.data_key()}:{path.name}:{index}:{n_draws}:{init_bones}:"
-                       f"{sample_cfg.key()}:{getattr(field, 'field_id', '')}".encode()
-                       ).hexdigest()[:16]
+    search_key = json.dumps(dataclasses.asdict(search_cfg), sort_keys=True)
+    key = hashlib.sha1(f"v{CACHE_VERSION}:{search_key}:{seed}:{path.name}:{index}:{n_draws}:"
+                       f"{tuple(init_bones)}:{sample_cfg.key()}:"
+                       f"{getattr(field, 'field_id', '')}".encode()).hexdigest()[:16]
     cpath = cache_dir / f"{frame.name}-{key}.npz"
     tfs = canonical_to_posed_transforms(body, frame.pose)[0]
     transl = torch.as_tensor(frame.transl)
@@ -120,7 +127,7 @@ def build_frame_pool(subject: Any, path: Path, index: int, body: BodyModel, fiel
         except FiteError:
             pass  # damaged cache: recompute
     focus = hand_focus_points(body, frame.pose, frame.transl) if sample_cfg.n_focus else None
-    parts = [subject_samples(frame, sample_cfg, cfg.seed * 1_000_003 + index * 101 + d, focus,
+    parts = [subject_samples(frame, sample_cfg, seed * 1_000_003 + index * 101 + d, focus,
                              cache_dir) for d in range(n_draws)]
     pts = np.concatenate([p for p, _ in parts]).astype(np.float32)
     occ = np.concatenate([o for _, o in parts]).astype(np.float32)
@@ -129,7 +136,7 @@ def build_frame_pool(subject: Any, path: Path, index: int, body: BodyModel, fiel
     if search:
         t0 = time.perf_counter()
         c = search_correspondences(field, torch.as_tensor(pts), tfs, transl, init_bones,
-                                   cfg.search())
+                                   search_cfg)
         stats["search_s"] = time.perf_counter() - t0
         stats["searched"] = float(len(pts))
         keep = c.valid.any(1).numpy()
@@ -146,31 +153,31 @@ def build_frame_pool(subject: Any, path: Path, index: int, body: BodyModel, fiel
 
 
 
-def subject_samples(frame: Any, sample_cfg: Any, seed: int, focus: np.ndarray | None,
-                    cache_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    from fite_core.data.occupancy import occupancy_samples
-
+def subject_samples(frame: Any, sample_cfg: OccupancySampleConfig, seed: int,
+                    focus: np.ndarray | None, cache_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """One draw of occupancy samples of ``frame`` (cached under ``cache_dir/samples``)."""
     return occupancy_samples(frame, sample_cfg, seed, focus_points=focus,
                              cache_dir=cache_dir / "samples")
 
 
 
-def near_surface_config(cfg: TemplateTrainConfig, n: int) -> Any:
-    """Evaluation samples: surface + noise only (no uniform, no hands)."""
-    return dataclasses.replace(cfg.samples(), n_surface=n, uniform_fraction=0.0, n_focus=0)
+def near_surface_config(sample_cfg: OccupancySampleConfig, n: int) -> OccupancySampleConfig:
+    """Evaluation samples: ``n`` surface + noise only (no uniform, no hands)."""
+    return dataclasses.replace(sample_cfg, n_surface=n, uniform_fraction=0.0, n_focus=0)
 
 
 
-def eval_pools(subject: Any, body: BodyModel, field: WeightField, cfg: TemplateTrainConfig,
-               cache_dir: Path, n_frames: int, n_points: int, split: str = "test"
-               ) -> list[FramePool]:
+def eval_pools(subject: Any, body: BodyModel, field: WeightField, search_cfg: SearchConfig,
+               sample_cfg: OccupancySampleConfig, seed: int, cache_dir: Path, n_frames: int,
+               n_points: int, split: str = "test") -> list[FramePool]:
     """Near-surface samples of up to ``n_frames`` frames of ``split`` with correspondences from
     all 24 bones (cached)."""
     paths = select_frames(subject.frame_paths(split), n_frames)
-    scfg = near_surface_config(cfg, n_points)
+    scfg = near_surface_config(sample_cfg, n_points)
     pools = []
     for i, p in enumerate(paths):
-        pool, _ = build_frame_pool(subject, p, 10_000 + i, body, field, cfg, cache_dir,
-                                   ALL_BONES, 1, scfg, search=True, drop_invalid=False)
+        pool, _ = build_frame_pool(subject, p, 10_000 + i, body, field, search_cfg, seed,
+                                   cache_dir, ALL_BONES, 1, scfg, search=True,
+                                   drop_invalid=False)
         pools.append(pool)
     return pools

@@ -15,9 +15,10 @@ function theorem at the root::
 
 implemented by :class:`ImplicitCorrespondence` (a ``torch.autograd.Function`` whose backward
 is exactly the two products above). :func:`train_template_ls` is stage one with this field:
-it writes the same run folder as ``fite_core.implicit_train.train_template`` (so
-``fite_core.extract.extract_run(run, out, field=load_learned_field(run))`` extracts it) plus
-``skinning.toml`` (:class:`LearnedSkinningConfig`) and ``skinning_field.npz``.
+it writes the same run folder as :func:`fite_core.template.train.train_template` (so
+:func:`fite_core.template.extract.extract_run` extracts it with the learned field) plus
+``skinning.toml`` (:class:`~fite_core.skinning.learned.LearnedSkinningConfig`) and
+``skinning_field.npz``.
 
 Shapes: ``N`` points, ``K`` candidates, 24 joints.
 """
@@ -25,8 +26,6 @@ Shapes: ``N`` points, ``K`` candidates, 24 joints.
 from __future__ import annotations
 
 import dataclasses
-import json
-import math
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -35,11 +34,12 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import nn
 
-from fite_core.data.subject import select_frames
-from fite_core.errors import FiteError
-from fite_core.fileio import atomic_path, load_config, save_config, write_text_atomic
+from fite_core.data.subject import open_subject
+from fite_core.device import default_device
+from fite_core.fileio import load_config, save_config
+from fite_core.progress import progress as progress_bar
+from fite_core.runs import RunFolder, run_loop
 from fite_core.skinning.learned import (
     LS_PROFILES,
     SKINNING_CONFIG_FILE,
@@ -52,46 +52,31 @@ from fite_core.skinning.learned import (
     ls_profile_config,
     pretrain_on_body,
 )
-from fite_core.template.correspondences import implicit_correspondences
-
-RUN_FORMAT = "fite-template-ls-run-1"
+from fite_core.template.config import TemplateTrainConfig, load_run_config, profile_config
+from fite_core.template.correspondences import (
+    aggregate_occupancy,
+    implicit_correspondences,
+    search_correspondences,
+)
+from fite_core.template.samples import build_frame_pool
+from fite_core.template.train import (
+    LS_RUN_FORMAT,
+    build_network,
+    checkpoint_state,
+    lr_at,
+    prepare_run,
+    training_frames,
+)
 
 _SAMPLES_ONLY = SimpleNamespace(field_id="learned-skinning")
-"""What :func:`train_template_ls` hands stage one's sample builder in place of a field (no
-search: only the ``field_id`` of the cache key is read, and it must not change as the field
-trains)."""
-
-
-
-def _append(path: Path, rec: dict[str, Any]) -> None:
-    with path.open("a", encoding="utf-8") as fh:
-        fh.write(json.dumps(rec) + "\n")
-
-
-
-def _save_checkpoint(path: Path, net: nn.Module, field: LearnedSkinningField,
-                     opt: torch.optim.Optimizer, step: int, elapsed: float,
-                     cfg: Any, ls_cfg: LearnedSkinningConfig) -> None:
-    state = {"model": net.state_dict(), "skinning": field.state_dict(),
-             "optimizer": opt.state_dict(), "step": step, "rng": torch.get_rng_state(),
-             "elapsed": elapsed,
-             "config": {k: list(v) if isinstance(v, tuple) else v
-                        for k, v in dataclasses.asdict(cfg).items()},
-             "skinning_config": dataclasses.asdict(ls_cfg), "format": RUN_FORMAT}
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
-
 
 
 def ls_train_step(net: Any, field: LearnedSkinningField, opt: torch.optim.Optimizer,
-                  pools: list[Any], cfg: Any, ls_cfg: LearnedSkinningConfig, step: int,
-                  targets: BodyWeightTargets, device: torch.device) -> dict[str, float]:
+                  pools: list[Any], cfg: TemplateTrainConfig, ls_cfg: LearnedSkinningConfig,
+                  step: int, targets: BodyWeightTargets, device: torch.device) -> dict[str, float]:
     """One joint step: re-search the batch's correspondences under the current field, attach
     implicit gradients, aggregate occupancy, BCE (+ the early body-weight term). Returns
     ``{"loss", "bce", "body", "valid"}``."""
-    from fite_core.template.correspondences import aggregate_occupancy, search_correspondences
-    from fite_core.template.train import lr_at
-
     g = torch.Generator().manual_seed(cfg.seed * 7_919 + step)
     fidx = torch.randint(len(pools), (cfg.batch_frames,), generator=g).tolist()
     bones = tuple(int(b) for b in cfg.init_bones)
@@ -101,7 +86,7 @@ def ls_train_step(net: Any, field: LearnedSkinningField, opt: torch.optim.Optimi
         pidx = torch.randint(pool.points.shape[0], (cfg.points_per_frame,), generator=g)
         xd = pool.points[pidx].to(device)
         tfs, transl = pool.tfs.to(device), pool.transl.to(device)
-        c = search_correspondences(field, xd, tfs, transl, bones, cfg.search())
+        c = search_correspondences(field, xd, tfs, transl, bones, cfg.search)
         valid = c.valid
         k = valid.shape[1]
         logits = torch.zeros(valid.shape, device=device)
@@ -133,119 +118,91 @@ def ls_train_step(net: Any, field: LearnedSkinningField, opt: torch.optim.Optimi
 
 
 
-def train_template_ls(subject_dir: str | Path, run_dir: str | Path, config: Any = None,
+
+def train_template_ls(subject_dir: str | Path, run_dir: str | Path,
+                      config: TemplateTrainConfig | None = None,
                       ls_config: LearnedSkinningConfig | None = None, progress: bool = True
                       ) -> dict[str, Any]:
     """Stage one with a jointly learned skinning field (FITE-LS), into ``run_dir``.
 
-    ``config`` is stage one's ``TemplateTrainConfig`` (default: the run's saved one, else the
-    ``cpu`` profile); correspondences are re-searched every step under the current field
-    (nothing is cached but the occupancy samples). Resumes from ``RUN/checkpoint.pt``.
-    Writes ``config.toml``, ``skinning.toml``, ``checkpoint.pt``, ``log.jsonl``,
-    ``subject.txt`` and, at the end, ``skinning_field.npz``.
+    ``config`` is stage one's :class:`TemplateTrainConfig` (default: the run's saved one,
+    else the ``cpu`` profile); ``ls_config`` the skinning network's (default: the run's
+    ``skinning.toml``, else the profile's), whose ``steps`` and ``points_per_frame`` (when
+    > 0) replace stage one's. Correspondences are searched again every step under the
+    current field (only the occupancy samples are cached). Resumes from the run's checkpoint
+    when both configs match it. Writes ``config.toml``, ``skinning.toml``, ``checkpoint.pt``,
+    ``log.jsonl``, ``subject.txt`` and, at the end, ``skinning_field.npz``.
 
     Returns ``{"run_dir", "step", "loss", "prep_s", "train_s", "pretrain_loss"}``.
     """
-    from fite_core.data.subject import filter_motions, open_subject
-    from fite_core.device import default_device
-    from fite_core.progress import progress as bar
-    from fite_core.runs import CHECKPOINT_FILE, CONFIG_FILE, LOG_FILE
-    from fite_core.template.samples import build_frame_pool
-    from fite_core.template.train import (
-        build_network,
-        load_checkpoint,
-        load_run_config,
-        profile_config,
-    )
-
-    run = Path(run_dir)
-    run.mkdir(parents=True, exist_ok=True)
-    if config is None:
-        config = load_run_config(run) if (run / CONFIG_FILE).exists() else profile_config("cpu")
-    cfg = dataclasses.replace(config, cache_correspondences=False)
-    if ls_config is None and (run / SKINNING_CONFIG_FILE).exists():
-        ls_config = load_config(LearnedSkinningConfig, run / SKINNING_CONFIG_FILE)
-    if ls_config is not None:
+    run = RunFolder(run_dir)
+    with run.lock():
+        if config is None:
+            config = load_run_config(run.path) if run.config_path.exists() else \
+                profile_config("cpu")
+        if ls_config is None:
+            ls_path = run.path / SKINNING_CONFIG_FILE
+            ls_config = load_config(LearnedSkinningConfig, ls_path) if ls_path.exists() \
+                else ls_profile_config(config.profile if config.profile in LS_PROFILES
+                                       else "cpu")
         over = {k: int(getattr(ls_config, k)) for k in ("steps", "points_per_frame")
                 if getattr(ls_config, k) > 0}
-        cfg = dataclasses.replace(cfg, **over)
-    if ls_config is None:
-        ls_path = run / SKINNING_CONFIG_FILE
-        ls_config = load_config(LearnedSkinningConfig, ls_path) if ls_path.exists() \
-            else ls_profile_config(cfg.profile if cfg.profile in LS_PROFILES else "cpu")
-    device = default_device()
-    subject = open_subject(subject_dir)
-    body = subject.load_body()
-    paths = select_frames(filter_motions(subject.frame_paths("train"), cfg.train_motions),
-                          cfg.max_train_frames)
-    if not paths:
-        raise FiteError("the subject has no training frames", path=subject.root / "train",
-                        expected="one or more *.npz frames", found="none")
-    save_config(cfg, run / CONFIG_FILE)
-    save_config(ls_config, run / SKINNING_CONFIG_FILE)
-    write_text_atomic(run / "subject.txt", str(Path(subject_dir).resolve()) + "\n")
+        config = dataclasses.replace(config, cache_correspondences=False, field="learned",
+                                     **over)
+        subject = open_subject(subject_dir)
+        body = subject.load_body()
+        cfg, ckpt = prepare_run(run, subject_dir, config, (LS_RUN_FORMAT,),
+                                {"skinning_config": dataclasses.asdict(ls_config)})
+        save_config(ls_config, run.path / SKINNING_CONFIG_FILE)
+        device = default_device()
+        paths = training_frames(subject, cfg)
 
-    t0 = time.perf_counter()
-    field = learned_field_for_body(body, ls_config).to(device)
-    ckpt_path = run / CHECKPOINT_FILE
-    ckpt = load_checkpoint(ckpt_path) if ckpt_path.exists() else None
-    if ckpt is not None and ckpt.get("format") != RUN_FORMAT:
-        raise FiteError("the run folder holds a checkpoint of another kind of run",
-                        path=ckpt_path, field="format", expected=RUN_FORMAT,
-                        found=str(ckpt.get("format")))
-    pre_losses: list[float] = []
-    if ckpt is None:
-        pre_losses = pretrain_on_body(field, body, progress=progress)
-    # samples only (no cached correspondences: the field changes every step)
-    pools = []
-    for i, p in enumerate(bar(paths, "template-LS: samples", quiet=not progress)):
-        pool, _ = build_frame_pool(subject, p, i, body, _SAMPLES_ONLY, cfg, run / "cache",
-                                   tuple(int(b) for b in cfg.init_bones), cfg.pool_draws,
-                                   cfg.samples(), search=False)
-        pools.append(pool)
-    prep_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        field = learned_field_for_body(body, ls_config).to(device)
+        pre_losses: list[float] = []
+        if ckpt is None:
+            pre_losses = pretrain_on_body(field, body, progress=progress)
+        # samples only (no cached correspondences: the field changes every step)
+        pools = []
+        for i, p in enumerate(progress_bar(paths, "template-LS: samples", quiet=not progress)):
+            pool, _ = build_frame_pool(subject, p, i, body, _SAMPLES_ONLY, cfg.search, cfg.seed,
+                                       run.path / "cache", cfg.init_bones, cfg.pool_draws,
+                                       cfg.samples, search=False)
+            pools.append(pool)
+        prep_s = time.perf_counter() - t0
 
-    net = build_network(cfg, body).to(device)
-    opt = torch.optim.Adam(net.param_groups(cfg.lr) + [
-        {"params": list(field.parameters()), "lr": ls_config.lr,
-         "lr_mult": ls_config.lr / cfg.lr}])
-    step, elapsed = 0, 0.0
-    if ckpt is not None:
-        net.load_state_dict(ckpt["model"])
-        field.load_state_dict(ckpt["skinning"])
-        opt.load_state_dict(ckpt["optimizer"])
-        step, elapsed = int(ckpt["step"]), float(ckpt["elapsed"])
-    log_path = run / LOG_FILE
-    if step == 0:
-        write_text_atomic(log_path, "")
-        _append(log_path, {"event": "start", "step": 0, "total": cfg.steps, "loss": math.nan,
-                           "time": 0.0, "prep_s": prep_s, "frames": len(pools),
-                           "pretrain_loss": pre_losses[-1] if pre_losses else None})
-    targets = BodyWeightTargets(body, ls_config.pretrain_noise)
-    t_start = time.perf_counter() - elapsed
-    last: dict[str, float] = {"loss": math.nan}
-    acc: dict[str, float] = {}
-    n_acc = 0
-    for s in bar(range(step, cfg.steps), "template-LS: training", total=cfg.steps - step,
-                 quiet=not progress):
-        net.train()
-        out = ls_train_step(net, field, opt, pools, cfg, ls_config, s, targets, device)
-        for k, v in out.items():
-            acc[k] = acc.get(k, 0.0) + v
-        n_acc += 1
-        step = s + 1
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            last = {k: v / n_acc for k, v in acc.items()}
-            _append(log_path, {"step": step, "total": cfg.steps, "time":
-                               time.perf_counter() - t_start, **last})
-            acc, n_acc = {}, 0
-        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            _save_checkpoint(ckpt_path, net, field, opt, step, time.perf_counter() - t_start,
-                             cfg, ls_config)
-    train_s = time.perf_counter() - t_start
-    field.cpu().save(run / SKINNING_FIELD_FILE)
-    _append(log_path, {"event": "done", "step": step, "total": cfg.steps,
-                       "loss": last.get("loss", math.nan), "time": train_s, "prep_s": prep_s})
-    return {"run_dir": run, "step": step, "loss": last.get("loss", math.nan),
-            "prep_s": prep_s, "train_s": train_s,
-            "pretrain_loss": pre_losses[-1] if pre_losses else None}
+        net = build_network(cfg, body).to(device)
+        opt = torch.optim.Adam(net.param_groups(cfg.lr) + [
+            {"params": list(field.parameters()), "lr": ls_config.lr,
+             "lr_mult": ls_config.lr / cfg.lr}])
+        step, elapsed = 0, 0.0
+        if ckpt is not None:
+            net.load_state_dict(ckpt["model"])
+            field.load_state_dict(ckpt["skinning"])
+            opt.load_state_dict(ckpt["optimizer"])
+            step, elapsed = int(ckpt["step"]), float(ckpt["elapsed"])
+        targets = BodyWeightTargets(body, ls_config.pretrain_noise)
+        ls_cfg = ls_config
+
+        def step_fn(s: int) -> dict[str, float]:
+            net.train()
+            return ls_train_step(net, field, opt, pools, cfg, ls_cfg, s, targets, device)
+
+        def state_fn(n: int, t: float) -> dict[str, Any]:
+            return checkpoint_state(net, opt, n, t, cfg, format=LS_RUN_FORMAT,
+                                    skinning=field.state_dict(),
+                                    skinning_config=dataclasses.asdict(ls_cfg))
+
+        result = run_loop(
+            run, start=step, total=cfg.steps, step_fn=step_fn, state_fn=state_fn,
+            log_every=cfg.log_every, checkpoint_every=cfg.checkpoint_every,
+            desc="template-LS: training", elapsed=elapsed,
+            start_info={"prep_s": prep_s, "frames": len(pools),
+                        "pretrain_loss": pre_losses[-1] if pre_losses else None},
+            done_extra=lambda: {"prep_s": prep_s}, progress=progress)
+        if result.done:
+            field.cpu().save(run.path / SKINNING_FIELD_FILE)
+    loss = result.record.get("loss")
+    return {"run_dir": run.path, "step": result.step,
+            "loss": float("nan") if loss is None else float(loss), "prep_s": prep_s,
+            "train_s": result.elapsed, "pretrain_loss": pre_losses[-1] if pre_losses else None}
