@@ -21,10 +21,12 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check fite_core fite_blender tests tools
+	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check fite_core fite_blender tests tools
+	$(VENV)/bin/lint-imports
 
 clean:
 	rm -rf $(VENV) demo_out

@@ -107,6 +107,17 @@ def load_npz_format(path: str | Path, tag: str, what: str) -> dict[str, np.ndarr
     return data
 
 
+class NpzArrays(dict):
+    """Arrays read from an ``.npz`` (a dict), remembering every key the file holds
+    (``file_keys``) when only some were read, so errors can list them."""
+
+    file_keys: list[str]
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.file_keys = sorted(self)
+
+
 def require_array(
     data: dict[str, np.ndarray],
     key: str,
@@ -117,8 +128,9 @@ def require_array(
 ) -> np.ndarray:
     """Fetch ``data[key]``; check presence, shape (None = any size), dtype kind, finiteness."""
     if key not in data:
+        keys = data.file_keys if isinstance(data, NpzArrays) else sorted(data)
         raise FiteError("missing key", path=path, field=key, expected="present",
-                        found=f"keys {sorted(data)}")
+                        found=f"keys {keys}")
     arr = np.asarray(data[key])
     if arr.dtype.kind not in dtype_kind:
         raise FiteError("wrong dtype", path=path, field=key, expected=f"kind in '{dtype_kind}'",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from fite_core.body.model import SMPL_PARENTS, BodyModel
@@ -122,3 +124,28 @@ def stand_in_body(cell: float = 0.02) -> BodyModel:
     return BodyModel(verts, faces, w.astype(np.float32), j, np.array(SMPL_PARENTS),
                      name="stand_in")
 
+
+
+def write_posed_subject(root: Path, body: BodyModel, n_train: int = 3, n_test: int = 1,
+                        points: int = 2000, pose_scale: float = 0.15, offset: float = 0.0,
+                        seed: int = 0, body_file: str = "open") -> Path:
+    """A subject folder whose scans are the posed body itself (pushed out by ``offset``
+    metres along the normals): ``n_train`` + ``n_test`` frames of random poses."""
+    from fite_core.body.lbs import pose_body
+    from fite_core.data.subject import ScanFrame, SubjectInfo, write_frame, write_subject_info
+    from fite_core.geometry.mesh import face_normals, sample_mesh_surface
+
+    write_subject_info(root, SubjectInfo(name=root.name, body=body_file))
+    rng = np.random.default_rng(seed)
+    for split, n in (("train", n_train), ("test", n_test)):
+        for i in range(n):
+            pose = np.zeros(72, np.float32)
+            pose[3:] = rng.normal(0, pose_scale, 69)
+            transl = rng.normal(0, 0.05, 3).astype(np.float32)
+            v = pose_body(body, pose[None], transl[None]).vertices[0].numpy()
+            pts, fidx, _ = sample_mesh_surface(v, body.faces, points, seed=seed * 1000 + i)
+            nrm = face_normals(v, body.faces)[fidx]
+            write_frame(root / split / f"{i:04d}.npz",
+                        ScanFrame(f"{i:04d}", pose, transl, v, body.faces, pts + offset * nrm,
+                                  nrm))
+    return root

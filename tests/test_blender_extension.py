@@ -1,9 +1,12 @@
 """The Blender extension end to end, in bpy background mode (one Blender session).
 
-Build the zip, install and enable it with Blender's own installer into a temporary user
-profile, import an AMASS motion, load a tiny avatar, step frames against fite_core, bake to
-PC2, draw the panels into a recording layout, render one frame with Cycles, disable the
-extension and check nothing of it remains (and the baked object still plays).
+Build the zip, check it with Blender's own validator, install and enable it with Blender's
+own installer into a temporary user profile, import every zipped module under the package
+name Blender gives it in a process that cannot see this checkout, import an AMASS motion,
+load a tiny avatar and the shipped one from the installed wheel, step frames against
+fite_core, bake to PC2, run the inspection operators, draw the panels into a recording
+layout, render one frame with Cycles, disable the extension and check nothing of it remains
+(and the baked object still plays).
 """
 
 from __future__ import annotations
@@ -27,13 +30,14 @@ FRAMES = 10
 
 
 def make_tiny_run(root: Path) -> Path:
-    """An untrained tiny-profile stage-two run, built through fite_core.avatar_train."""
+    """An untrained tiny-profile stage-two run, built through fite_core.avatar.train."""
     import torch
 
     from fite_core.avatar.config import profile_config
-    from fite_core.avatar.train import Trainer, save_checkpoint
+    from fite_core.avatar.train import Trainer
     from fite_core.body.files import load_body
     from fite_core.fileio import save_config
+    from fite_core.runs import RunFolder
     from fite_core.template.package import template_from_body
 
     run = root / "run"
@@ -44,7 +48,7 @@ def make_tiny_run(root: Path) -> Path:
     save_config(cfg, run / "config.toml")
     trainer = Trainer(cfg, run, [{"name": "s", "template": "templates/s.npz"}], [tpl],
                       torch.device("cpu"))
-    save_checkpoint(run / "checkpoint.pt", trainer.state_dict())
+    RunFolder(run).save_checkpoint(trainer.state_dict())
     return run
 
 
@@ -68,7 +72,7 @@ def _set_user_resources(value: str | None) -> None:
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    from fite_blender.extension_cli import build_extension
+    from fite_blender.headless.extension_cli import build_extension
     from fite_core.body.files import load_body
     from fite_core.motion.builtin import procedural_motion
     from fite_core.motion.files import save_amass_npz
@@ -101,20 +105,138 @@ def ext():
     return sys.modules[PKG]
 
 
+def ext_site_packages() -> Path:
+    """Where Blender unpacked the extension's wheels (the extensions' shared site-packages)."""
+    site = Path(bpy.utils.user_resource("EXTENSIONS")) / ".local" / "lib"
+    found = sorted(site.glob("python3.*/site-packages"))
+    assert found, f"no site-packages under {site}"
+    return found[0]
+
+
 def test_zip_layout(env):
+    addon = Path(__file__).resolve().parent.parent / "fite_blender" / "addon"
     with zipfile.ZipFile(env["zip"]) as zf:
         names = set(zf.namelist())
         manifest = zf.read("blender_manifest.toml").decode()
-    assert {"blender_manifest.toml", "__init__.py", "operators.py", "panels.py",
-            "preferences.py", "avatar_object.py", "bake.py", "armature.py"} <= names
-    assert "commands.py" not in names and not any("__pycache__" in n for n in names)
     wheels = [n for n in names if n.startswith("wheels/") and n.endswith(".whl")]
     assert wheels == ["wheels/fite_core-0.1.0-py3-none-any.whl"]
+    shipped = {p.relative_to(addon).as_posix() for p in addon.rglob("*")
+               if p.is_file() and "__pycache__" not in p.parts}
+    assert names == shipped | set(wheels) | {"blender_manifest.toml"}  # addon/ = the package
+    assert {"__init__.py", "operators.py", "panels.py", "preferences.py", "avatar_object.py",
+            "bake.py", "armature.py", "blender_manifest.toml"} <= names
     assert 'wheels = ["./wheels/fite_core-0.1.0-py3-none-any.whl"]' in manifest
     with zipfile.ZipFile(env["zip"]) as zf, zipfile.ZipFile(zf.open(wheels[0])) as whl:
         inner = set(whl.namelist())
-    assert "fite_core/body/lbs.py" in inner and "fite_core/assets/open_body.npz" in inner
-    assert "fite_core-0.1.0.dist-info/RECORD" in inner
+    assert "fite_core/body/lbs.py" in inner and "fite_core-0.1.0.dist-info/RECORD" in inner
+    assets = Path(__file__).resolve().parent.parent / "fite_core" / "assets"
+    want = {"fite_core/assets/" + p.relative_to(assets).as_posix() for p in assets.rglob("*")
+            if p.is_file() and "__pycache__" not in p.parts}
+    assert "fite_core/assets/demo_avatar/checkpoint.pt" in want
+    assert want <= inner, sorted(want - inner)  # every asset, the demo checkpoint included
+    assert not any("__pycache__" in n or n.endswith(".pyc") for n in inner)
+
+
+def test_blender_validator_accepts_the_zip(env):
+    """Blender's own ``blender_ext.py validate`` (shipped inside the bpy module)."""
+    script = (Path(bpy.utils.system_resource("SCRIPTS")) / "addons_core" / "bl_pkg" / "cli"
+              / "blender_ext.py")
+    assert script.is_file(), script
+    r = subprocess.run([sys.executable, str(script), "validate", str(env["zip"])],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "FATAL" not in r.stdout + r.stderr, r.stdout + r.stderr
+    assert "Success" in r.stdout
+
+
+def test_builder_refuses_what_blender_refuses(tmp_path):
+    """A permission reason over Blender's 64 characters stops the build, naming the key."""
+    from fite_blender.headless.extension_cli import MANIFEST, read_manifest
+    from fite_core.errors import FiteError
+
+    source = Path(__file__).resolve().parent.parent / MANIFEST
+    text = source.read_text("utf-8")
+    assert read_manifest(source)["permissions"]["files"]
+    bad = tmp_path / MANIFEST
+    bad.write_text(text.replace('files = "', 'files = "' + "x" * 60, 1), "utf-8")
+    with pytest.raises(FiteError, match="permissions.files"):
+        read_manifest(bad)
+    network = read_manifest(source)["permissions"]["network"]
+    bad.write_text(text.replace(f'"{network}"', '"pip installs the dependencies."'), "utf-8")
+    with pytest.raises(FiteError, match="permissions.network.*punctuation"):
+        read_manifest(bad)
+
+
+# A process that sees only what Blender installed: this checkout's fite_blender cannot be
+# imported and fite_core resolves to the copy unpacked from the extension's wheel.
+INSTALLED_ONLY = r"""
+import importlib, importlib.abc, importlib.machinery, json, sys
+
+site, pkg, names = sys.argv[1], sys.argv[2], sys.argv[3:]
+
+class InstalledOnly(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] == "fite_blender":
+            raise ImportError(f"{name}: the checkout is blocked in this process")
+        if name == "fite_core":
+            return importlib.machinery.PathFinder.find_spec(name, [site])
+        return None
+
+sys.meta_path.insert(0, InstalledOnly())
+import bpy
+
+out = {"enable": sorted(bpy.ops.preferences.addon_enable(module=pkg))}
+out["after_register"] = sorted(m for m in ("torch", "fite_core") if m in sys.modules)
+out["files"] = {n: importlib.import_module(n).__file__ for n in names}
+out["after_imports"] = sorted(m for m in ("torch", "fite_core") if m in sys.modules)
+import fite_core
+out["fite_core"] = fite_core.__file__
+out["missing"] = importlib.import_module(pkg + ".preferences").missing_dependencies()
+# no addon_disable: disabling the only extension that needs the wheel would uninstall it
+print("RESULT" + json.dumps(out))
+"""
+
+
+def test_every_zipped_module_imports_under_bl_ext(env):
+    with zipfile.ZipFile(env["zip"]) as zf:
+        modules = sorted(n for n in zf.namelist() if n.endswith(".py"))
+    assert len(modules) >= 7
+    names = [f"{PKG}.{m[:-3].replace('/', '.')}".removesuffix(".__init__") for m in modules]
+    site = ext_site_packages()
+    assert os.environ["BLENDER_USER_RESOURCES"].startswith(str(env["tmp"]))  # inherited
+    proc = subprocess.run([sys.executable, "-c", INSTALLED_ONLY, str(site), PKG, *names],
+                          capture_output=True, text=True, timeout=120)
+    line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT")), None)
+    assert line is not None, proc.stdout[-3000:] + proc.stderr[-3000:]
+    got = json.loads(line[len("RESULT"):])
+    assert got["enable"] == ["FINISHED"]
+    ext_dir = Path(bpy.utils.user_resource("EXTENSIONS")) / "user_default" / "fite"
+    for name, path in got["files"].items():  # each from the installed extension
+        assert Path(path).parent == ext_dir, (name, path)
+    assert got["after_register"] == [] and got["after_imports"] == []  # lazy fite_core, torch
+    assert Path(got["fite_core"]).is_relative_to(site)  # the wheel's copy works on its own
+    assert got["missing"] == []
+
+
+def test_addon_has_no_absolute_project_imports():
+    """The extension imports itself relatively: absolute ``fite_blender`` imports cannot
+    resolve under Blender's ``bl_ext.<repo>.fite`` package name."""
+    import ast
+
+    addon = Path(__file__).resolve().parent.parent / "fite_blender" / "addon"
+    files = sorted(addon.rglob("*.py"))
+    assert len(files) >= 7
+    bad = []
+    for path in files:
+        for node in ast.walk(ast.parse(path.read_text("utf-8"), str(path))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module or ""]
+            else:
+                continue
+            bad += [f"{path.name}:{node.lineno}: {n}" for n in names
+                    if n.partition(".")[0] == "fite_blender"]
+    assert bad == []
 
 
 def test_installed_enabled_with_dependencies(env):
@@ -123,8 +245,7 @@ def test_installed_enabled_with_dependencies(env):
     ext_dir = Path(bpy.utils.user_resource("EXTENSIONS")) / "user_default" / "fite"
     assert (ext_dir / "blender_manifest.toml").exists()
     assert Path(ext().__file__).parent == ext_dir
-    site = Path(bpy.utils.user_resource("EXTENSIONS")) / ".local" / "lib"
-    assert list(site.glob("python3.*/site-packages/fite_core/body/lbs.py")), "wheel not unpacked"
+    assert (ext_site_packages() / "fite_core" / "body" / "lbs.py").exists(), "wheel not unpacked"
     status = {d.module: d for d in sys.modules[PKG + ".preferences"].dependency_status()}
     assert set(status) >= {"torch", "numpy", "scipy", "trimesh", "fite_core"}
     assert all(d.found and d.version for d in status.values()), status
@@ -164,17 +285,25 @@ def test_import_amass_motion(env):
     env["arm"] = arm.name
 
 
-def _expected(env, frame, mode="POINTS"):
-    from fite_core.avatar.model import Avatar
-
-    seq_y = env.setdefault("seq_y", None)
+def _pose_y(env):
+    """The imported motion in body space: ``(poses [T,72], transl [T,3])``."""
+    seq_y = env.get("seq_y")
     if seq_y is None:
         from fite_core.motion.files import load_motion
 
-        seq_y = load_motion(env["motion"]).to_y_up(env["body"].joints[0])
+        seq_y = load_motion(env["motion"]).retarget(env["body"].joints[0])
         env["seq_y"] = seq_y
-    av = env.setdefault("avatar_ref", Avatar.load(env["run"]))
-    p, t = seq_y.poses[frame - 1:frame], seq_y.transl[frame - 1:frame]
+    return seq_y.poses, seq_y.transl
+
+
+def _expected(env, frame, mode="POINTS"):
+    from fite_core.avatar.model import Avatar
+
+    poses, transl = _pose_y(env)
+    if "avatar_ref" not in env:
+        env["avatar_ref"] = Avatar.load(env["run"])
+    av = env["avatar_ref"]
+    p, t = poses[frame - 1:frame], transl[frame - 1:frame]
     if mode == "MESH":
         return av.pose_mesh(p, t)[0], None
     pts, nrm = av.pose(p, t)
@@ -224,6 +353,81 @@ def test_mesh_mode_matches_pose_mesh(env):
     assert len(obj.data.polygons) == len(env["avatar_ref"].mesh_faces)
     assert np.abs(_mesh_co(obj) - verts).max() < 2e-4
     bpy.data.objects.remove(obj)
+
+
+def test_shipped_avatar_loads_from_the_installed_wheel(env):
+    """The demo avatar inside the extension's own fite_core (checkpoint included)."""
+    from fite_core.avatar.model import Avatar
+
+    shipped = ext_site_packages() / "fite_core" / "assets" / "demo_avatar"
+    assert (shipped / "checkpoint.pt").is_file()
+    scene = bpy.context.scene
+    scene.frame_set(2)
+    res = bpy.ops.fite.load_avatar(directory=str(shipped), armature=env["arm"], mode="POINTS")
+    assert res == {"FINISHED"}
+    obj = next(o for o in scene.objects if o.get("fite_run_dir") == str(shipped))
+    pts, _ = Avatar.load(shipped).pose(*(a[1:2] for a in _pose_y(env)))
+    assert len(obj.data.vertices) == len(pts[0]) > 1000
+    assert np.abs(_mesh_co(obj) - pts[0]).max() < 2e-4
+    bpy.data.objects.remove(obj)
+
+
+def test_inspection_operators(env):
+    """Template weights, the current posmaps and the features as pictures (fite_core's
+    pictures module through the operators)."""
+    from fite_core.avatar.posmap import posmap_image
+    from fite_core.eval.pictures import weight_colors
+
+    scene = bpy.context.scene
+    avatar = scene.objects[env["avatar_obj"]]
+    bpy.context.view_layer.objects.active = avatar
+    scene.frame_set(3)
+    live = sys.modules[PKG + ".avatar_object"].live_avatar(avatar)
+    made = []
+    try:
+        assert bpy.ops.fite.template_show() == {"FINISHED"}
+        tpl_obj = next(o for o in scene.objects if o.get("fite_template"))
+        made.append(tpl_obj)
+        joint = scene.fite.joint
+        col = np.empty(len(tpl_obj.data.vertices) * 4, np.float32)
+        tpl_obj.data.color_attributes["fite_weight"].data.foreach_get("color", col)
+        j = list(ops_joint_names()).index(joint)
+        want = weight_colors(live.avatar.template.mesh_weights[:, j])
+        assert np.abs(col.reshape(-1, 4) - want).max() < 1e-6 and np.ptp(want[:, 0]) > 0.5
+
+        bpy.context.view_layer.objects.active = avatar
+        assert bpy.ops.fite.posmaps() == {"FINISHED"}
+        pose, _ = sys.modules[PKG + ".avatar_object"].current_pose(avatar.parent)
+        strip = posmap_image(live.avatar.posmaps(pose))  # [H, 4W, 3]
+        h, w4 = strip.shape[:2]
+        for k in range(4):
+            img = bpy.data.images[f"FITE Posmap {k}"]
+            assert tuple(img.size) == (w4 // 4, h)
+            px = np.empty(h * (w4 // 4) * 4, np.float32)
+            img.pixels.foreach_get(px)
+            px = px.reshape(h, w4 // 4, 4)[::-1]  # Blender's row 0 is the bottom
+            assert np.abs(px[..., :3] - strip[:, k * w4 // 4:(k + 1) * w4 // 4]).max() < 1e-6
+
+        assert bpy.ops.fite.features_pca() == {"FINISHED"}
+        feat = scene.objects["FITE Features"]
+        made.append(feat)
+        rgba = np.empty(len(feat.data.vertices) * 4, np.float32)
+        feat.data.color_attributes["fite_pca"].data.foreach_get("color", rgba)
+        rgba = rgba.reshape(-1, 4)
+        assert len(rgba) == live.avatar.num_points and np.all((rgba >= 0) & (rgba <= 1))
+        assert rgba[:, :3].std(0).min() > 0.05  # three components, spread out
+    finally:
+        for obj in made:
+            bpy.data.objects.remove(obj)
+
+
+def ops_joint_names() -> tuple[str, ...]:
+    """The Joint menu of the extension, which must be SMPL's joints in SMPL order."""
+    from fite_core.body.model import SMPL_JOINT_NAMES
+
+    names = tuple(n for n, _, _ in sys.modules[PKG + ".operators"].JOINT_ITEMS)
+    assert names == SMPL_JOINT_NAMES
+    return names
 
 
 def test_bake_pc2(env):
@@ -332,7 +536,7 @@ def test_training_log_timer_and_cancel(env):
 
 
 def test_render_one_frame(env):
-    from fite_blender.batch import setup_render
+    from fite_blender.headless.batch import setup_render
 
     scene = bpy.context.scene
     setup_render(scene, 64, 4)
@@ -377,10 +581,18 @@ def test_disable_leaves_nothing_and_bake_plays(env):
     assert np.abs(co.reshape(-1, 3) - env["pc2"][2]).max() < 1e-5
 
 
-def test_batch_errors_give_one_line(env, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "fite_blender.batch", "--avatar",
-                        str(tmp_path / "nope"), "--motion", str(env["motion"]), "--out",
-                        str(tmp_path / "x.blend")], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2
-    err = [ln for ln in r.stderr.splitlines() if ln.startswith("fite_blender.batch: error")]
-    assert len(err) == 1 and "nope" in err[0]
+@pytest.mark.parametrize("how", ["module", "script"])
+def test_batch_errors_give_one_line(env, tmp_path, how):
+    """``python -m fite_blender.headless.batch ...`` and the script form that
+    ``blender -b -P fite_blender/headless/batch.py -- ...`` runs: no package, and (``-S``: no
+    site-packages, so no installed project) the checkout put on sys.path by the script."""
+    batch = Path(__file__).resolve().parent.parent / "fite_blender" / "headless" / "batch.py"
+    entry = ["-m", "fite_blender.headless.batch"] if how == "module" else \
+        ["-S", str(batch), "--"]
+    r = subprocess.run([sys.executable, *entry, "--avatar", str(tmp_path / "nope"), "--motion",
+                        str(env["motion"]), "--out", str(tmp_path / "x.blend")],
+                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    err = [ln for ln in r.stderr.splitlines()
+           if ln.startswith("fite_blender.headless.batch: error")]
+    assert len(err) == 1 and "nope" in err[0], r.stderr

@@ -14,7 +14,7 @@ from fite_core.body.model import SMPL_PARENTS, BodyModel
 from fite_core.cli import main
 from fite_core.geometry.ply import read_ply
 from fite_core.motion.files import load_motion, save_amass_npz
-from fite_core.motion.sequence import PoseSequence
+from fite_core.motion.sequence import SMPL_REST_PELVIS, PoseSequence
 
 
 def toy_body(n: int = 60) -> BodyModel:
@@ -96,7 +96,8 @@ def test_pose_amass_is_turned_y_up(capsys, tmp_path, body_path):
     rest = toy_body().vertices
     rot = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # Z-up world seen from Y-up
     j = toy_body().joints[0]
-    np.testing.assert_allclose(v, (rest - j) @ rot.T + j @ rot.T, atol=1e-5)
+    # the pelvis lands where AMASS's trans (here 0) puts SMPL's rest pelvis, turned Y-up
+    np.testing.assert_allclose(v, (rest - j) @ rot.T + SMPL_REST_PELVIS @ rot.T, atol=1e-5)
 
 
 def test_motion_info_and_save(capsys, tmp_path):
@@ -112,7 +113,7 @@ def test_motion_info_and_save(capsys, tmp_path):
     from fite_core.body.files import load_body
     from fite_core.geometry.rotations import axis_angle_to_quat
 
-    back = load_motion(out).to_y_up(load_body("open").joints[0])
+    back = load_motion(out).retarget(load_body("open").joints[0])
     want = load_motion("squat:20")
     dots = np.abs((axis_angle_to_quat(back.poses.reshape(-1, 3))
                    * axis_angle_to_quat(want.poses.reshape(-1, 3))).sum(-1))

@@ -71,7 +71,7 @@ def _tiny_subject(root: Path, body, frames: int = 4) -> Path:
 
 
 def test_demo_end_to_end_and_blend_plays_without_fite_core(tmp_path):
-    from fite_blender.demo import HOLDOUT_FILE, DemoRecipe, export_avatar, run_demo
+    from fite_blender.headless.demo import HOLDOUT_FILE, DemoRecipe, export_avatar, run_demo
     from fite_core.body.files import load_body
     from tests.test_blender_extension import make_tiny_run
 

@@ -1,21 +1,17 @@
-"""fite_blender.armature against fite_core.lbs: Blender's Armature modifier is LBS."""
+"""fite_blender.addon.armature against fite_core.body.lbs: Blender's Armature modifier is
+LBS."""
 
 import bpy  # the 'blender' extra: make test installs it, so a missing bpy is a failure
 import numpy as np
 import pytest
 import torch
 
-from fite_blender.armature import (
-    BODY_TO_BLENDER,
-    apply_pose,
-    build_body_rig,
-    keyframe_sequence,
-    read_pose,
-)
+from fite_blender.addon.armature import apply_pose, build_body_rig, keyframe_sequence, read_pose
 from fite_core.body.files import load_body
 from fite_core.body.lbs import pose_body
 from fite_core.body.model import SMPL_JOINT_NAMES, SMPL_PARENTS
 from fite_core.errors import FiteError  # noqa: E402
+from fite_core.geometry.axes import Y_UP_TO_Z_UP, y_up_to_z_up, z_up_to_y_up
 from fite_core.geometry.rotations import axis_angle_to_matrix
 
 pytestmark = pytest.mark.bpy
@@ -52,7 +48,7 @@ def evaluated_body_vertices(mesh_obj) -> np.ndarray:
         evaluated.to_mesh_clear()
     world = np.array(evaluated.matrix_world, dtype=np.float64)
     pts = co.reshape(-1, 3).astype(np.float64) @ world[:3, :3].T + world[:3, 3]
-    return pts @ BODY_TO_BLENDER  # row vectors: C^T @ p
+    return z_up_to_y_up(pts)
 
 
 def lbs(body, pose, transl) -> np.ndarray:
@@ -74,7 +70,7 @@ def test_rig_structure_and_frames(body, scene):
     world = np.array(arm.matrix_world)[:3, :3]
     assert np.allclose(world @ [0, 1, 0], [0, 0, 1], atol=1e-6)
     assert np.allclose(world @ [0, 0, 1], [0, -1, 0], atol=1e-6)
-    assert np.allclose(world, BODY_TO_BLENDER, atol=1e-6)
+    assert np.allclose(world, Y_UP_TO_Z_UP, atol=1e-6)
     # the mesh: body vertices, 24 groups, an LBS-exact Armature modifier
     assert mesh.parent == arm
     assert [g.name for g in mesh.vertex_groups] == list(SMPL_JOINT_NAMES)
@@ -90,7 +86,7 @@ def test_rig_structure_and_frames(body, scene):
     # rest: stands on the Blender ground, unchanged shape
     rest = evaluated_body_vertices(mesh)
     assert np.abs(rest - body.vertices).max() < 1e-6
-    z_world = (rest @ BODY_TO_BLENDER.T)[:, 2]
+    z_world = y_up_to_z_up(rest)[:, 2]
     assert abs(z_world.min()) < 0.01
 
 

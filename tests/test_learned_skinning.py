@@ -207,3 +207,41 @@ def test_train_template_ls_updates_the_field_through_correspondences(tmp_path):
     # resuming a finished run trains nothing more
     again = train_template_ls(subj, run, None, None, progress=False)
     assert again["step"] == 3
+
+
+def test_train_template_ls_resumes_and_checks_both_configs(tmp_path):
+    from fite_core.runs import RunFolder
+    from fite_core.skinning.learned import ls_profile_config
+    from fite_core.template.config import profile_config
+    from fite_core.template.train_ls import train_template_ls
+
+    subj = tmp_path / "subj"
+    make_toy_subject(subj)
+    cfg = profile_config("tiny", steps=4, points_per_frame=48, checkpoint_every=2,
+                         samples={"n_surface": 80, "n_focus": 0}, eval_frames=0)
+    ls = ls_profile_config("tiny", pretrain_steps=5)
+    train_template_ls(subj, tmp_path / "straight", cfg, ls, progress=False)
+
+    def stop(step, metrics):
+        if step == 3:
+            raise KeyboardInterrupt
+
+    run = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        train_template_ls(subj, run, cfg, ls, progress=False, callback=stop)
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 2
+    res = train_template_ls(subj, run, None, None, progress=False)
+    assert res["step"] == 4
+    a, b = RunFolder(tmp_path / "straight"), RunFolder(run)
+    assert [(r["step"], r["loss"]) for r in a.step_records()] == \
+        [(r["step"], r["loss"]) for r in b.step_records()]
+    assert [r.get("event") for r in b.records() if "event" in r] == ["start", "resume", "done"]
+    sa = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=True)
+    sb = torch.load(run / "checkpoint.pt", weights_only=True)
+    for k in sa["skinning"]:
+        assert torch.equal(sa["skinning"][k], sb["skinning"][k]), k
+    # another skinning config, or another stage-one config, in the same folder is refused
+    with pytest.raises(FiteError, match="field 'skinning_config.lr'"):
+        train_template_ls(subj, run, cfg, dataclasses.replace(ls, lr=1e-2), progress=False)
+    with pytest.raises(FiteError, match="field 'seed'"):
+        train_template_ls(subj, run, dataclasses.replace(cfg, seed=5), ls, progress=False)

@@ -72,10 +72,10 @@ def test_amass_variants(tmp_path):
     np.testing.assert_allclose(load_motion(tmp_path / "smpl.npz").poses, poses[:, :72])
 
 
-def test_z_up_to_y_up_equals_rotating_vertices():
+def test_retarget_of_the_same_body_equals_rotating_vertices():
     body = toy_body()
-    seq = random_sequence(6, seed=3)
-    y = seq.to_y_up(body.joints[0])
+    seq = random_sequence(6, seed=3)  # no source pelvis: the translation is this body's
+    y = seq.retarget(body.joints[0])
     assert y.up_axis == "y"
     v_z = pose_body(body, seq.poses, seq.transl).vertices.double()
     v_y = pose_body(body, y.poses, y.transl).vertices.double()
@@ -83,11 +83,53 @@ def test_z_up_to_y_up_equals_rotating_vertices():
     assert torch.allclose(rot @ torch.tensor([0.0, 0, 1], dtype=torch.float64),
                           torch.tensor([0.0, 1, 0], dtype=torch.float64))
     assert torch.allclose(v_y, v_z @ rot.T, atol=1e-4)
-    back = y.to_z_up(body.joints[0])
-    assert np.all(rotation_angle_between(back.poses.reshape(-1, 3),
-                                         seq.poses.reshape(-1, 3)) < 1e-5)
-    np.testing.assert_allclose(back.transl, seq.transl, atol=1e-5)
-    assert y.to_y_up(body.joints[0]).up_axis == "y"  # idempotent
+    again = y.retarget(body.joints[0])  # idempotent
+    np.testing.assert_array_equal(again.transl, y.transl)
+    np.testing.assert_array_equal(again.poses, y.poses)
+
+
+def test_amass_pelvis_follows_trans_for_any_body():
+    """AMASS ``trans`` moves SMPL's rest pelvis: posed with a body whose pelvis sits
+    elsewhere (the open body's is 0.91 m above its feet), that body's pelvis must land on the
+    same path, ``C (SMPL_REST_PELVIS + trans)``, not 0.91 m off it."""
+    from fite_core.geometry.axes import Z_UP_TO_Y_UP
+    from fite_core.motion.sequence import SMPL_REST_PELVIS
+
+    amass = random_sequence(8, seed=5)
+    amass = PoseSequence(amass.poses, amass.transl, 60.0, "z", "amass", source_format="amass",
+                         pelvis=SMPL_REST_PELVIS)
+    for pelvis in ([0.0, 0.91, 0.0], [0.02, -0.2, 0.05]):
+        joints = toy_body().joints.copy()
+        joints[1:] += np.asarray(pelvis) - joints[0]
+        joints[0] = pelvis
+        body = BodyModel(toy_body().vertices, toy_body().faces, toy_body().weights, joints,
+                         np.array(SMPL_PARENTS))
+        y = amass.retarget(body.joints[0])
+        posed_pelvis = pose_body(body, y.poses, y.transl).joints[:, 0].numpy()
+        want = (np.asarray(SMPL_REST_PELVIS) + amass.transl) @ Z_UP_TO_Y_UP.T
+        np.testing.assert_allclose(posed_pelvis, want, atol=1e-5)
+        # written back as AMASS (trans for SMPL's pelvis) and read again: the same motion
+        back = y.to_amass()
+        np.testing.assert_allclose(back.transl, amass.transl, atol=1e-5)
+        assert np.all(rotation_angle_between(back.poses.reshape(-1, 3),
+                                             amass.poses.reshape(-1, 3)) < 1e-5)
+
+
+def test_subject_frames_carry_their_body_pelvis(tmp_path):
+    from fite_core.body.files import load_body
+    from fite_core.data.subject import SubjectInfo, write_subject_info
+    from fite_core.motion.sequence import SMPL_REST_PELVIS
+
+    frames = tmp_path / "s" / "train"
+    frames.mkdir(parents=True)
+    for i in range(2):
+        np.savez(frames / f"{i:03d}.npz", pose=np.zeros(72), transl=np.zeros(3))
+    external = load_motion(frames)  # no subject.toml: FITE/POP/CAPE frames, fitted to SMPL
+    np.testing.assert_allclose(external.pelvis, SMPL_REST_PELVIS)
+    write_subject_info(tmp_path / "s", SubjectInfo(name="s", body="open"))
+    own = load_motion(frames)
+    np.testing.assert_allclose(own.pelvis, load_body("open").joints[0])
+    np.testing.assert_allclose(own.retarget(load_body("open").joints[0]).transl, own.transl)
 
 
 def test_resample_halves_frames_and_slerps():

@@ -7,9 +7,9 @@ pytestmark = pytest.mark.bpy
 
 
 def test_tiny_simulation_writes_valid_frames(tmp_path):
-    from fite_blender.synth import SynthConfig, generate_subject
-    from fite_blender.synth_cli import subject_stats
+    from fite_blender.headless.synth import generate_subject
     from fite_core.data.subject import open_subject
+    from fite_core.data.synthetic import SynthConfig, subject_stats
     from fite_core.fileio import load_npz, read_toml
     from tests.helpers import stand_in_body
 
@@ -47,7 +47,7 @@ def test_tiny_simulation_writes_valid_frames(tmp_path):
 
 
 def test_outfit_defaults():
-    from fite_blender.synth import SynthConfig, synth_config
+    from fite_core.data.synthetic import SynthConfig, synth_config
 
     assert synth_config("dress") == SynthConfig()
     tight = synth_config("tight", frames=5)
@@ -62,7 +62,7 @@ def test_garment_follows_the_rig_from_the_canonical_pose():
     import bpy
     import torch
 
-    from fite_blender import synth
+    from fite_blender.headless import synth
     from fite_core.body.lbs import canonical_pose, relative_transforms, skin_points
     from fite_core.data.garments import GarmentConfig, make_garment
     from tests.helpers import stand_in_body

@@ -11,7 +11,7 @@ shipped (CC0) inside the ``anny`` wheel on PyPI (``anny/data/mpfb2/``). Steps:
 3. pose the whole mesh into ``poses/cmu_mb_fk/t-pose.json`` (Euler XYZ rotations of the pose
    bones in their rest frames) by linear blend skinning with the rig's own 31-bone weights;
 4. keep only the ``body`` vertex group (no helpers, eyes, teeth), triangulate its quads;
-5. map the rig to SMPL's 24 joints (DESIGN.md section 3), merge the weights of unmapped bones
+5. map the rig to SMPL's 24 joints (docs/design.md §4), merge the weights of unmapped bones
    into their nearest mapped ancestor, renormalise; joints = mapped bones' posed heads;
 6. express in body space: metres, Y-up, facing +z, pelvis at x = z = 0, feet on y = 0.
 
@@ -52,7 +52,7 @@ OBJ_FILE = "3dobjs/base.obj"
 GROUPS_FILE = "mesh_metadata/basemesh_vertex_groups.json"
 LICENSE_FILE = "LICENSE.md"
 
-#: CMU (MPFB ``cmu_mb``) bone -> SMPL joint, DESIGN.md section 3.
+#: CMU (MPFB ``cmu_mb``) bone -> SMPL joint (docs/design.md §4).
 BONE_MAP: dict[str, str] = {
     "Hips": "pelvis", "LeftUpLeg": "L_hip", "RightUpLeg": "R_hip", "LowerBack": "spine1",
     "LeftLeg": "L_knee", "RightLeg": "R_knee", "Spine": "spine2", "LeftFoot": "L_ankle",

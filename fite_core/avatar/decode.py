@@ -1,4 +1,5 @@
-"""Stage two: the point avatar (paper 3.2, A.1; DESIGN.md section 8) and its inference API.
+"""Stage two's forward pass: a subject's fixed data and the decoding of its points (paper 3.2,
+A.1; docs/design.md §9).
 
 For each template point ``p`` (canonical) with skinning weights ``w`` and learned geometric
 feature ``z`` (64 values per point per subject), and a pose with per-point blended LBS
@@ -8,11 +9,7 @@ transform ``(R, t)``:
     normal = normalise(R n)
 
 where ``(r, n) = D([pose feature, z, p])`` and the pose feature is sampled from the four
-view U-Nets at the point's projected pixel. Training lives in :mod:`fite_core.avatar_train`.
-
-A run folder (interface 7) holds ``config.toml`` (:class:`AvatarConfig`), ``checkpoint.pt``
-(``torch.load(weights_only=True)``), ``log.jsonl`` and ``templates/`` (the templates it was
-trained on, copied, so a run is self-contained).
+view U-Nets at the point's projected pixel.
 """
 
 from __future__ import annotations

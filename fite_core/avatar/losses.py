@@ -1,4 +1,4 @@
-"""Stage-two training (paper A.4), novel-scan fitting (A.6) and evaluation.
+"""Stage two's losses (paper A.4) and their schedules.
 
 Losses per frame (model points ``x`` with normals ``n``; scan points ``s`` with normals
 ``m``; nearest pairs found without gradient (k-d tree on CPU, chunked distances on CUDA),
@@ -7,9 +7,6 @@ gradients through the chosen pairs):
     L = lambda_p (mean_s |s - x(s)|^2 + mean_x ((x - s(x)) . m(x))^2)
       + lambda_n mean_x |n - m(x)|_1 + lambda_c mean |0.005 C(z)|^2
       + lambda_r mean |0.01 r|^2 + lambda_g mean z^2
-
-Every random choice of step ``k`` (batch order, scan subsets) derives from ``(seed, k)``, so a
-run resumed from its checkpoint reproduces the uninterrupted run exactly.
 """
 
 from __future__ import annotations

@@ -1,18 +1,9 @@
-"""Stage two: the point avatar (paper 3.2, A.1; DESIGN.md section 8) and its inference API.
+"""A trained point avatar and its inference API (:class:`Avatar`).
 
-For each template point ``p`` (canonical) with skinning weights ``w`` and learned geometric
-feature ``z`` (64 values per point per subject), and a pose with per-point blended LBS
-transform ``(R, t)``:
-
-    point  = R (p + 0.005 C(z)) + t + R (0.01 r) + transl
-    normal = normalise(R n)
-
-where ``(r, n) = D([pose feature, z, p])`` and the pose feature is sampled from the four
-view U-Nets at the point's projected pixel. Training lives in :mod:`fite_core.avatar_train`.
-
-A run folder (interface 7) holds ``config.toml`` (:class:`AvatarConfig`), ``checkpoint.pt``
-(``torch.load(weights_only=True)``), ``log.jsonl`` and ``templates/`` (the templates it was
-trained on, copied, so a run is self-contained).
+An avatar is a stage-two run folder (:mod:`fite_core.avatar.train`): ``config.toml``,
+``checkpoint.pt`` (read with ``weights_only=True``), ``templates/`` (the templates it was
+trained on, copied, so a run is self-contained) and ``mesh_mask.npz`` when fitted. It poses
+the points (:func:`fite_core.avatar.decode.decode_points`) and the template-topology mesh.
 """
 
 from __future__ import annotations
@@ -42,7 +33,7 @@ CHECKPOINT_FORMAT = "fite-avatar-1"
 
 
 class Avatar:
-    """A trained avatar (interface 9). Use :meth:`load`.
+    """A trained avatar. Use :meth:`load`.
 
     Attributes:
         template: the subject's :class:`ClothedTemplate`.
@@ -74,7 +65,7 @@ class Avatar:
              device: str | torch.device | None = None, mesh_mask: bool = True) -> Avatar:
         """Load a run folder (``config.toml`` + ``checkpoint.pt`` + ``templates/``, and
         ``mesh_mask.npz`` when there, unless ``mesh_mask`` is False:
-        :mod:`fite_core.avatar_mesh`)."""
+        :mod:`fite_core.avatar.mesh_mask`)."""
         run_dir = Path(run_dir)
         if not run_dir.is_dir():
             raise FiteError("avatar run folder not found", path=run_dir,

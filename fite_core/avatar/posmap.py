@@ -1,4 +1,4 @@
-"""Projection-based pose encoding (paper 3.2; DESIGN.md section 8).
+"""Projection-based pose encoding (paper 3.2; docs/design.md §9).
 
 Four orthographic views of the canonical clothed template. Each pixel of a view's position
 map ("posmap") stores the POSED position of the template surface point seen there, with the

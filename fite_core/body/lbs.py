@@ -1,4 +1,4 @@
-"""Linear blend skinning in torch, batched.
+"""Linear blend skinning in torch, batched, and FITE's canonical pose.
 
 Conventions (SMPL): pose is axis-angle ``[B, 72]`` (24 joints x 3, root first), each joint's
 rotation is applied about its rest position in its parent's posed frame, rest rotations are

@@ -51,8 +51,7 @@ def animate(run: Path, motion: str, out: Path, formats: tuple[str, ...], mesh: b
                         found=",".join(bad) or "none")
     av = Avatar.load(run, subject=subject)
     seq = load_motion(motion, frames=frames)
-    if seq.up_axis == "z":
-        seq = seq.to_y_up(np.asarray(av.template.body_joints[0]))
+    seq = seq.retarget(np.asarray(av.template.body_joints[0]))
     out.mkdir(parents=True, exist_ok=True)
     pts_all, nrm_all, mesh_all = [], [], []
     for i in progress(range(0, seq.num_frames, batch), "animate",

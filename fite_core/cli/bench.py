@@ -1,14 +1,14 @@
 """``fite bench``: the speed suite in one place, one JSON line per case.
 
 Each case comes from the module that owns the work, and every figure sits beside a reference
-measured in the same run (DESIGN.md section 10):
+measured in the same run (docs/design.md §11):
 
 - ``skinning``: ``fite_core.skinning.bench_skinning`` (diffused-field solve, size, accuracy,
   query rate beside plain ``F.grid_sample`` on the same grid and points);
-- ``template``: ``fite_core.implicit_train.bench_template`` (Broyden correspondence
+- ``template``: ``fite_core.bench.template.bench_template`` (Broyden correspondence
   throughput, stage-one iterations with cached vs per-iteration search beside the plain MLP,
   farthest-point sampling);
-- ``avatar``: ``fite_core.avatar.bench_avatar`` (posmap gather vs rasterising, U-Nets and
+- ``avatar``: ``fite_core.bench.avatar.bench_avatar`` (posmap gather vs rasterising, U-Nets and
   decoder per frame, decoder FLOP/s against the dense matmul rate);
 - ``animate``: end-to-end ``Avatar.pose`` per frame on a procedural motion, beside posing the
   same points by LBS alone and the dense matmul rate (measured here).
@@ -98,7 +98,7 @@ def _bench(args: argparse.Namespace) -> int:
         try:
             from fite_core.bench.avatar import bench_avatar
         except ImportError:
-            missing.append("avatar: fite_core.avatar.bench_avatar")
+            missing.append("avatar: fite_core.bench.avatar.bench_avatar")
         else:
             profiles = tuple(p for p in args.avatar_profiles.split(",") if p)
             counts = tuple(int(p) for p in args.avatar_points.split(",") if p)

@@ -37,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def body_summary(body: object) -> dict:
-    """The facts ``fite body info`` prints for a :class:`~fite_core.body.BodyModel`."""
+    """The facts ``fite body info`` prints for a :class:`~fite_core.body.model.BodyModel`."""
     b = body  # typed loosely to keep the import lazy
     return {
         "name": b.name, "joints": int(b.joints.shape[0]), "vertices": b.num_vertices,
@@ -74,7 +74,7 @@ def pose_cmd(args: argparse.Namespace) -> int:
     seq = load_motion(args.motion, fps=args.fps, frames=args.frames, seed=args.seed)
     if seq.betas is not None and body.shapedirs is not None:
         body = body.with_betas(seq.betas)
-    seq = seq.to_y_up(body.joints[0])
+    seq = seq.retarget(body.joints[0])
     if args.fps is not None and abs(seq.fps - args.fps) > 1e-9:
         seq = seq.resample(args.fps)
     if args.frames is not None and seq.num_frames > args.frames:

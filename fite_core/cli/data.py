@@ -1,4 +1,4 @@
-"""``fite data``: check a subject folder against the training-data format (DESIGN.md 5)."""
+"""``fite data``: check a subject folder against the training-data format (docs/design.md §6)."""
 
 from __future__ import annotations
 

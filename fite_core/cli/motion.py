@@ -34,7 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def sequence_summary(seq: object) -> dict:
-    """The facts ``fite motion info`` prints for a :class:`~fite_core.motion.PoseSequence`."""
+    """The facts ``fite motion info`` prints for a
+    :class:`~fite_core.motion.sequence.PoseSequence`."""
     s = seq
     return {
         "source": s.source, "source_format": s.source_format, "frames": s.num_frames,

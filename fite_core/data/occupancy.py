@@ -92,7 +92,7 @@ def outer_surface_samples(
 
 @dataclasses.dataclass
 class OccupancySampleConfig:
-    """Stage one's per-frame occupancy samples (DESIGN.md section 7).
+    """Stage one's per-frame occupancy samples (docs/design.md §8).
 
     ``n_surface`` points of ``scan_pc`` plus Gaussian noise of ``sigma``; ``uniform_fraction``
     x ``n_surface`` uniform in the cube ``[-box, box]^3`` centred on the frame's ``transl``;

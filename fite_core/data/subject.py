@@ -1,4 +1,4 @@
-"""The per-frame subject format (DESIGN.md section 5), outer-surface sampling and occupancy.
+"""The subject folder: the training-data format (docs/design.md §6).
 
 A subject is a folder::
 
@@ -8,9 +8,8 @@ A subject is a folder::
 
 Each frame file holds ``pose [72]``, ``transl [3]``, ``scan_v [V,3]``, ``scan_f [F,3]``,
 ``scan_pc [N,3]`` and ``scan_n [N,3]`` (unit normals, N equal across the subject's frames), in
-the scan world frame (metres, Y-up). Scans may be open surfaces (simulated garments are), so
-inside/outside comes from the generalized winding number of the scan (libigl's fast winding
-number), never from ray parity; ``scan_pc`` samples only the outer surface.
+the scan world frame (metres, Y-up). Scans may be open surfaces; ``scan_pc`` samples only the
+outer surface (:mod:`fite_core.data.occupancy`).
 """
 
 from __future__ import annotations
@@ -280,7 +279,7 @@ def open_subject(root: str | Path, require_info: bool = True) -> Subject:
         info = read_subject_info(root)
     elif require_info:
         raise FiteError("no subject.toml in the subject folder (write one with "
-                        "fite_core.scans.write_subject_info)", path=root / SUBJECT_FILE)
+                        "fite_core.data.subject.write_subject_info)", path=root / SUBJECT_FILE)
     else:
         info = SubjectInfo(name=root.name)
     return Subject(root, info)
@@ -323,7 +322,7 @@ class SubjectFrames:
 
 
 def load_subject_frames(root: str | Path, split: str = "train") -> SubjectFrames:
-    """Read a subject folder's ``split`` (interface 5) into a :class:`SubjectFrames`."""
+    """Read a subject folder's ``split`` into a :class:`SubjectFrames`."""
 
     subj = open_subject(root)
     frames = list(subj.frames(split))

@@ -130,7 +130,8 @@ def resolve_motions(cfg: SynthConfig, body: BodyModel) -> list[tuple[str, PoseSe
 
     Built-in motions ease in from the canonical pose over up to a second; their lead is
     ``cfg.lead_frames``, so the exported frames show the motion at its own speed. A motion
-    file starts where it starts (lead 0) and is cut to ``cfg.frames``.
+    file is retargeted to ``body``, starts where it starts (lead 0) and is cut to
+    ``cfg.frames``.
     """
     out: list[tuple[str, PoseSequence, int]] = []
     lead = max(0, int(cfg.lead_frames))
@@ -138,9 +139,7 @@ def resolve_motions(cfg: SynthConfig, body: BodyModel) -> list[tuple[str, PoseSe
         out.append((str(name), procedural_motion(str(name), cfg.frames + lead, cfg.fps,
                                                  cfg.seed + k), lead))
     if cfg.motion_file:
-        seq = load_motion(cfg.motion_file)
-        if seq.up_axis != "y":
-            seq = seq.to_y_up(body.joints[0])
+        seq = load_motion(cfg.motion_file).retarget(body.joints[0])
         if abs(seq.fps - cfg.fps) > 1e-6:
             seq = seq.resample(cfg.fps)
         seq = seq.slice(0, min(cfg.frames, seq.num_frames))

@@ -1,1 +1,1 @@
-"""TODO"""
+"""Evaluation: the metrics and the paper's comparisons. See README.md in this folder."""

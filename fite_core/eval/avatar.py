@@ -16,9 +16,9 @@ from fite_core.data.subject import load_subject_frames
 def evaluate_avatar(run: str | Path, subject_dir: str | Path, split: str = "test",
                     subject: int | str = 0, device: str | torch.device | None = None,
                     max_frames: int | None = None) -> dict[str, Any]:
-    """Point metrics (``fite_core.metrics.point_metrics``) of FITE and of the LBS-posed
+    """Point metrics (:func:`fite_core.eval.metrics.point_metrics`) of FITE and of the LBS-posed
     template alone on a subject's ``split``, averaged over frames; and of the
-    template-topology mesh: ``mesh`` on 200k surface samples (DESIGN.md section 9),
+    template-topology mesh: ``mesh`` on 200k surface samples (docs/design.md §10),
     ``mesh_equal_samples`` on as many samples as the avatar has points."""
     from fite_core.avatar.model import Avatar
     from fite_core.eval.metrics import mesh_point_metrics, point_metrics

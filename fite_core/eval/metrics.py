@@ -1,4 +1,4 @@
-"""Evaluation metrics (DESIGN.md section 9, paper A.4 Eqs. 6-7).
+"""Evaluation metrics (docs/design.md §10, paper A.4 Eqs. 6-7).
 
 Distances are divided by the ground truth's bounding-box diagonal. ``d_cham`` is the mean of
 the two mean squared nearest-neighbour distances (the printed Eq. (6) halved; tables report it
@@ -132,9 +132,9 @@ def uniformity_cv(points: Any) -> float:
 def mesh_point_metrics(vertices: np.ndarray, faces: np.ndarray, gt_points: np.ndarray,
                        gt_normals: np.ndarray, samples: int = 200_000, seed: int = 0
                        ) -> dict[str, float]:
-    """:func:`fite_core.metrics.point_metrics` of ``samples`` area-uniform surface samples
+    """:func:`fite_core.eval.metrics.point_metrics` of ``samples`` area-uniform surface samples
     of a mesh (``vertices [V,3]``, ``faces [F,3]``; face normals) against a scan's oriented
-    points ``[M,3]`` (DESIGN.md section 9: 200k samples on a mesh)."""
+    points ``[M,3]`` (docs/design.md §10: 200k samples on a mesh)."""
     from fite_core.geometry.mesh import face_normals, sample_mesh_surface
 
     pts, fidx, _ = sample_mesh_surface(vertices, faces, samples, seed=seed)

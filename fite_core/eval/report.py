@@ -198,7 +198,7 @@ def write_report(out_dir: str | Path, rows: Sequence[dict[str, Any]], command: s
     md = ["# FITE evaluation", "", "Reproduce with:", "", "```", command, "```", "",
           "d_cham: mean of the two mean squared nearest-neighbour distances, divided by the "
           "scan's bounding-box diagonal squared, x 1e5; S_cos: mean of the two |mean cosine| "
-          "of matched normals (paper A.4; DESIGN.md section 9). Model points against the "
+          "of matched normals (paper A.4; docs/design.md §10). Model points against the "
           "scan's outer-surface points.", ""]
     if extra and extra.get("notes"):
         md += [f"- {n}" for n in extra["notes"]] + [""]

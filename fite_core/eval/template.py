@@ -33,7 +33,7 @@ def pose_canonical_points(body: BodyModel, points: np.ndarray, normals: np.ndarr
 def evaluate_template(tpl: ClothedTemplate, subject: Any, split: str = "test",
                       max_frames: int = 0, n_body_points: int | None = None) -> dict[str, Any]:
     """d_cham of the LBS-posed template points and of the posed minimal body against each
-    frame's scan points (``fite_core.metrics.point_metrics``), averaged over frames."""
+    frame's scan points (:func:`fite_core.eval.metrics.point_metrics`), averaged over frames."""
     from fite_core.eval.metrics import point_metrics
     from fite_core.template.package import template_from_body
 

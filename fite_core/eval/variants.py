@@ -1,14 +1,16 @@
-"""The paper's comparisons (Tables S1/S3/S5; DESIGN.md section 9): variants, training, tables.
+"""The paper's comparisons (Tables S1/S3/S5; docs/design.md §10): variants, training, tables.
 
 Variants, each made by the same stage-one and stage-two trainers with one switch:
 
 - ``FITE``: stage one with the diffused skinning field, stage two on its template.
-- ``FITE-NS``: the nearest-body-point field (``fite_core.skinning.NearestPointField``) in
-  stage one and for the template's weights.
+- ``FITE-NS``: the nearest-body-point field
+  (:class:`~fite_core.skinning.nearest.NearestPointField`) in stage one and for the
+  template's weights.
 - ``FITE-LS``: stage one with a skinning network learned jointly, as SNARF
-  (``fite_core.learned_skinning``); the template's weights come from that network.
+  (:mod:`fite_core.skinning.learned`, :mod:`fite_core.template.train_ls`); the template's
+  weights come from that network.
 - ``POP+PPE``: stage two on the minimal body as the template
-  (``fite_core.template.template_from_body``): FITE minus the learned template.
+  (:func:`fite_core.template.package.template_from_body`): FITE minus the learned template.
 - ``LBS``: FITE's template posed by linear blend skinning alone (no stage two).
 
 A report folder holds ``runs/<subject>/<variant-dir>/`` (``template_run/``, ``template.npz``,
@@ -16,9 +18,10 @@ A report folder holds ``runs/<subject>/<variant-dir>/`` (``template_run/``, ``te
 resolution), ``results.md``, ``results.json`` and ``plots/``. Runs found there are reused
 (resumed when unfinished).
 
-Metrics per test frame: ``fite_core.metrics.point_metrics`` of the model's points and normals
-against the frame's ``scan_pc``/``scan_n`` (distances over the scan's bounding-box diagonal),
-and ``uniformity_cv`` of the model's points; averaged per (variant, outfit, split kind).
+Metrics per test frame: :func:`fite_core.eval.metrics.point_metrics` of the model's points and
+normals against the frame's ``scan_pc``/``scan_n`` (distances over the scan's bounding-box
+diagonal), and ``uniformity_cv`` of the model's points; averaged per (variant, outfit, split
+kind).
 The test split holds interpolation and extrapolation frames: ``splits.toml`` of the subject
 (written by the synthetic generator) says which.
 """

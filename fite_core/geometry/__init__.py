@@ -1,1 +1,1 @@
-"""TODO"""
+"""Geometry on arrays: the bottom layer of the method. See README.md in this folder."""

@@ -1,8 +1,8 @@
-"""Point caches for animated avatars (PLY files: :mod:`fite_core.plyio`).
+"""PC2 point caches for animated avatars (PLY files: :mod:`fite_core.geometry.ply`).
 
 PC2 (the point-cache format Blender's Mesh Cache modifier reads), little-endian::
 
-    char[12] "POINTCACHE2\0"; int32 version (1); int32 points; float32 start frame;
+    char[12] "POINTCACHE2\\0"; int32 version (1); int32 points; float32 start frame;
     float32 sample rate; int32 samples; then float32 [samples, points, 3].
 
 Coordinates are written as given (body space, Y-up); Blender's side converts at the object.

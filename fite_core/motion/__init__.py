@@ -1,1 +1,1 @@
-"""TODO"""
+"""Pose sequences: files, built-in motions, retargeting to a body. See README.md in this folder."""

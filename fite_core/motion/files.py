@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from fite_core.errors import FiteError
-from fite_core.fileio import read_toml, require_array, require_zip, save_npz_atomic
+from fite_core.fileio import NpzArrays, read_toml, require_array, require_zip, save_npz_atomic
 from fite_core.motion.builtin import BUILTIN_MOTIONS, DEFAULT_BUILTIN_FRAMES, procedural_motion
-from fite_core.motion.sequence import PoseSequence
+from fite_core.motion.sequence import SMPL_REST_PELVIS, PoseSequence
 
 DEFAULT_FOLDER_FPS = 30.0
 
@@ -26,15 +26,15 @@ BODY_POSE_VALUES = 66  # root + 21 body joints shared by SMPL, SMPL-H and SMPL-X
 
 
 
-def _read_npz_keys(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+def _read_npz_keys(path: Path, keys: tuple[str, ...]) -> NpzArrays:
     """Read only ``keys`` (those present) from an ``.npz``, without pickles; every failure is
     a :class:`FiteError` naming the file (and the key when one member is bad)."""
     require_zip(path)
-    out: dict[str, np.ndarray] = {}
+    out = NpzArrays()
     key = None
     try:
         with np.load(path, allow_pickle=False) as data:
-            out["__keys__"] = np.array(sorted(data.files))
+            out.file_keys = sorted(data.files)
             for key in keys:
                 if key in data.files:
                     out[key] = data[key]
@@ -51,8 +51,8 @@ def _read_npz_keys(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
 
 
 
-def _keys_of(data: dict[str, np.ndarray]) -> list[str]:
-    return [str(k) for k in data.get("__keys__", np.array([])).tolist()]
+def _keys_of(data: NpzArrays) -> list[str]:
+    return list(data.file_keys)
 
 
 
@@ -130,17 +130,50 @@ def read_amass_npz(path: str | Path) -> PoseSequence:
     if "betas" in data:
         betas = require_array(data, "betas", path).reshape(-1)
     gender = _text(data["gender"]) if "gender" in data else None
-    return PoseSequence(poses, trans, fps, "z", str(path), betas, gender, "amass")
+    return PoseSequence(poses, trans, fps, "z", str(path), betas, gender, "amass",
+                        np.array(SMPL_REST_PELVIS))
 
+
+
+def _subject_toml(folder: Path) -> Path | None:
+    """``subject.toml`` beside or above a folder of frames, if any."""
+    for cand in (folder / "subject.toml", folder.parent / "subject.toml"):
+        if cand.is_file():
+            return cand
+    return None
 
 
 def _subject_fps(folder: Path) -> float | None:
-    for cand in (folder / "subject.toml", folder.parent / "subject.toml"):
-        if cand.is_file():
-            fps = read_toml(cand).get("fps")
-            if isinstance(fps, int | float) and fps > 0:
-                return float(fps)
+    cand = _subject_toml(folder)
+    if cand is not None:
+        fps = read_toml(cand).get("fps")
+        if isinstance(fps, int | float) and fps > 0:
+            return float(fps)
     return None
+
+
+def frames_pelvis(folder: Path) -> np.ndarray:
+    """The rest pelvis ``[3]`` of the body a folder of frames was made for: its subject's
+    body (``subject.toml`` beside or above, with its betas) when there is one and it loads,
+    else SMPL's (FITE, POP and CAPE frames are fitted to SMPL)."""
+    from fite_core.body.files import load_body
+
+    cand = _subject_toml(folder)
+    if cand is None:
+        return np.array(SMPL_REST_PELVIS)
+    info = read_toml(cand)
+    spec = str(info.get("body", "open"))
+    if spec != "open":
+        path = Path(spec).expanduser()
+        spec = str(path if path.is_absolute() else cand.parent / path)
+    try:
+        body = load_body(spec)
+        betas = info.get("betas") or []
+        if len(betas):
+            body = body.with_betas(np.asarray(betas, dtype=np.float32))
+    except FiteError:
+        return np.array(SMPL_REST_PELVIS)
+    return body.joints[0].astype(np.float64)
 
 
 
@@ -171,7 +204,7 @@ def read_frame_folder(folder: str | Path, fps: float | None = None) -> PoseSeque
     poses, transl = zip(*(_frame_arrays(p) for p in files), strict=True)
     rate = fps if fps is not None else (_subject_fps(folder) or DEFAULT_FOLDER_FPS)
     return PoseSequence(np.stack(poses), np.stack(transl), rate, "y", str(folder), None, None,
-                        "frames")
+                        "frames", frames_pelvis(folder))
 
 
 
@@ -223,7 +256,7 @@ def load_motion(path: str | Path, fps: float | None = None, frames: int | None =
             raise FiteError("empty sequence", path=p, field="pose",
                             expected="at least 1 frame", found="0 frames")
         return PoseSequence(pose, transl, fps or DEFAULT_FOLDER_FPS, "y", str(p), None, None,
-                            "fite-frame")
+                            "fite-frame", frames_pelvis(p.parent))
     raise FiteError("not a motion file", path=p, field="poses",
                     expected="AMASS keys 'poses','trans' or FITE keys 'pose','transl'",
                     found=f"keys {keys}")
@@ -234,13 +267,15 @@ def save_amass_npz(path: str | Path, seq: PoseSequence, root_joint: np.ndarray |
                    layout: str = "smplh") -> None:
     """Write ``seq`` in the AMASS layout (Z-up): ``poses`` ``[T,156]`` (``layout="smplh"``),
     ``[T,165]`` (``"smplx"``) or ``[T,72]`` (``"smpl"``), ``trans``, ``mocap_framerate``,
-    ``betas``, ``gender``. A Y-up sequence is converted with :meth:`PoseSequence.to_z_up`
-    about ``root_joint`` (the body's rest pelvis; default the origin, exact only if the
-    reader converts back about the same point). SMPL-H/X files keep joints 0..21 only."""
+    ``betas``, ``gender``. A Y-up sequence is converted with :meth:`PoseSequence.to_amass`
+    (``root_joint``: the rest pelvis of the body it poses, when the sequence does not say),
+    so ``trans`` moves SMPL's rest pelvis as AMASS's does and reading the file back
+    (:meth:`PoseSequence.retarget`) gives the same motion. SMPL-H/X files keep joints 0..21
+    only."""
     if layout not in AMASS_LAYOUT_WIDTH:
         raise FiteError("unknown AMASS layout", field="layout",
                         expected=str(list(AMASS_LAYOUT_WIDTH)), found=repr(layout))
-    z = seq.to_z_up(np.zeros(3) if root_joint is None else root_joint)
+    z = seq.to_amass(root_joint)
     width = AMASS_LAYOUT_WIDTH[layout]
     poses = np.zeros((z.num_frames, width), np.float32)
     keep = 72 if width == 72 else BODY_POSE_VALUES

@@ -22,8 +22,16 @@ from fite_core.geometry.rotations import (
     slerp_axis_angle,
 )
 
+SMPL_REST_PELVIS: np.ndarray = np.array([0.0, -0.22, 0.03])
+"""SMPL's rest pelvis relative to its origin (metres, model frame; a centimetre or two more or
+less with the shape). AMASS's ``trans`` moves this point: the pelvis in the AMASS world is
+``SMPL_REST_PELVIS + trans``. A body whose rest pelvis sits elsewhere (the open body's is
+0.91 m above its feet) must put its pelvis there too (:meth:`PoseSequence.retarget`)."""
+SMPL_REST_PELVIS.setflags(write=False)
+
 
 def smoothstep(x: np.ndarray) -> np.ndarray:
+    """The cubic ease ``3x^2 - 2x^3`` of ``x`` clipped to [0, 1]."""
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
 
@@ -46,6 +54,9 @@ class PoseSequence:
         gender: ``"male"``/``"female"``/``"neutral"`` when the source said so.
         source_format: ``"amass"``, ``"frames"`` (per-frame folder), ``"fite-frame"``,
             ``"builtin"`` or ``""``.
+        pelvis: the rest pelvis ``[3]`` of the body ``transl`` was made for (SMPL's,
+            :data:`SMPL_REST_PELVIS`, for AMASS; the subject's body for a subject's frames),
+            or None when ``transl`` is meant for whichever body poses it (built-in motions).
     """
 
     poses: np.ndarray
@@ -56,9 +67,12 @@ class PoseSequence:
     betas: np.ndarray | None = None
     gender: str | None = None
     source_format: str = ""
+    pelvis: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         where = self.source or "pose sequence"
+        if self.pelvis is not None:
+            self.pelvis = np.asarray(self.pelvis, dtype=np.float64).reshape(3)
         self.poses = np.ascontiguousarray(self.poses, dtype=np.float32)
         self.transl = np.ascontiguousarray(self.transl, dtype=np.float32)
         if self.poses.ndim != 2 or self.poses.shape[1] != 72:
@@ -114,24 +128,50 @@ class PoseSequence:
         transl = (self.transl.astype(np.float64) + j) @ rot.T - j
         return poses, transl
 
-    def to_y_up(self, root_joint: np.ndarray) -> PoseSequence:
-        """The sequence in a Y-up world (a copy if already Y-up).
+    def retarget(self, pelvis: np.ndarray) -> PoseSequence:
+        """The motion for a body whose rest pelvis is ``pelvis [3]`` (``body.joints[0]``), in
+        the Y-up body world.
 
-        ``root_joint [3]`` is the body's rest pelvis position (``body.joints[0]``); with it the
-        conversion is exact: posing the result equals posing the original and rotating the
-        vertices by -90 degrees about X.
+        The body's pelvis follows the path of the source body's pelvis (:attr:`pelvis`; for
+        AMASS, ``SMPL_REST_PELVIS + trans`` turned Y-up), whatever the two bodies' proportions:
+        ``transl' = C (pelvis_src + transl) - pelvis`` with ``C`` the up-axis rotation (identity
+        for a Y-up motion), and the root orientation turned by ``C``. The result's
+        :attr:`pelvis` is ``pelvis``, so retargeting again to the same body changes nothing.
         """
-        if self.up_axis == "y":
-            return self._with(poses=self.poses.copy(), transl=self.transl.copy())
-        poses, transl = self._convert_up(Z_UP_TO_Y_UP, root_joint)
-        return self._with(poses=poses, transl=transl, up_axis="y")
+        target = np.asarray(pelvis, dtype=np.float64).reshape(3)
+        source = target if self.pelvis is None else np.asarray(self.pelvis, np.float64)
+        rot = Z_UP_TO_Y_UP if self.up_axis == "z" else np.eye(3)
+        poses, transl = self._moved(rot, source, target)
+        return self._with(poses=poses, transl=transl, up_axis="y", pelvis=target)
 
-    def to_z_up(self, root_joint: np.ndarray) -> PoseSequence:
-        """Inverse of :meth:`to_y_up` (for writing AMASS files)."""
+    def to_amass(self, pelvis: np.ndarray | None = None) -> PoseSequence:
+        """The inverse of :meth:`retarget` for AMASS files: Z-up, ``transl`` moving SMPL's rest
+        pelvis along this motion's pelvis path. ``pelvis`` is the rest pelvis of the body this
+        (Y-up) motion poses when :attr:`pelvis` is not set."""
         if self.up_axis == "z":
             return self._with(poses=self.poses.copy(), transl=self.transl.copy())
-        poses, transl = self._convert_up(Z_UP_TO_Y_UP.T, root_joint)
-        return self._with(poses=poses, transl=transl, up_axis="z")
+        own = self.pelvis if self.pelvis is not None else pelvis
+        if own is None:
+            raise FiteError("the motion does not say which body its translation is for",
+                            path=self.source or None, field="pelvis",
+                            expected="the rest pelvis of the body it poses", found="none")
+        poses, transl = self._moved(Z_UP_TO_Y_UP.T, np.asarray(own, np.float64),
+                                    np.asarray(SMPL_REST_PELVIS, np.float64))
+        return self._with(poses=poses, transl=transl, up_axis="z",
+                          pelvis=np.array(SMPL_REST_PELVIS))
+
+    def _moved(self, rot: np.ndarray, source: np.ndarray, target: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Poses with the root turned by ``rot [3,3]`` and translations that carry the pelvis
+        of a body with rest pelvis ``target`` along ``rot (source + transl)``."""
+        poses = self.poses.copy()
+        if not np.allclose(rot, np.eye(3)):
+            q_c = matrix_to_quat(rot)
+            poses[:, :3] = quat_to_axis_angle(quat_mul(q_c[None],
+                                                       axis_angle_to_quat(self.poses[:, :3])))
+        transl = (self.transl.astype(np.float64) + source) @ rot.T - target
+        return poses, transl
+
 
     def resample(self, fps: float) -> PoseSequence:
         """Resample to ``fps`` over the same time span (frame k at time k/fps): slerp for every
@@ -164,7 +204,7 @@ def warmup(sequence: PoseSequence, frames: int, start_transl: np.ndarray | None 
     if frames <= 0:
         return sequence
     if sequence.up_axis != "y":
-        raise FiteError("warm-up needs a Y-up sequence; convert with to_y_up first",
+        raise FiteError("warm-up needs a Y-up sequence; retarget it first",
                         path=sequence.source or None, field="up_axis", expected="'y'",
                         found=repr(sequence.up_axis))
     from fite_core.body.lbs import canonical_pose

@@ -18,8 +18,9 @@ from fite_core.errors import FiteError
 
 
 class WeightField(Protocol):
-    """What stage one needs of a skinning field (``fite_core.skinning.SkinningField``,
-    ``NearestPointField`` or a test stand-in)."""
+    """What stage one needs of a skinning field
+    (:class:`~fite_core.skinning.diffused.SkinningField`, ``NearestPointField``, the learned
+    field or a test stand-in)."""
 
     def query(self, points: torch.Tensor) -> torch.Tensor:  # [..., N, 3] -> [..., N, 24]
         ...

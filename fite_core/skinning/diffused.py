@@ -1,18 +1,13 @@
-"""Skinning fields in canonical space: the diffused field of FITE (paper A.2) and FITE-NS.
+"""The diffused skinning field of FITE (paper A.2; docs/design.md §7).
 
-A skinning field maps a canonical point ``[3]`` to 24 skinning weights. Both fields here live
-in CANONICAL space (the body posed into FITE's canonical pose,
-:func:`fite_core.template.body_in_canonical_pose`).
-
-* :class:`SkinningField` - the diffused field: 24 channels on a regular grid (the cube of
-  DESIGN.md section 6), queried by trilinear interpolation with border clamp, differentiable
-  w.r.t. the points. Built by :func:`build_diffused_field` (numerics in
-  :mod:`fite_core.skinning_solve`), saved as one ``.npz`` plus a ``.toml`` beside it.
-* :class:`NearestPointField` - the weights of the nearest canonical body vertex (FITE-NS).
-
+A skinning field maps a canonical point ``[3]`` to 24 skinning weights; it lives in
+CANONICAL space (the body posed into FITE's canonical pose,
+:func:`fite_core.body.lbs.body_in_canonical_pose`). :class:`SkinningField` holds 24 channels
+on a regular grid, queried by trilinear interpolation with border clamp and differentiable
+w.r.t. the points. :func:`build_diffused_field` solves it (numerics in
+:mod:`fite_core.skinning.solver`); it is saved as one ``.npz`` plus a ``.toml`` beside it.
 :func:`check_field` measures a field against its body (surface error, smoothness along probe
-lines through loose-clothing space, value ranges) and :func:`bench_skinning` times builds and
-queries.
+lines through loose-clothing space, value ranges).
 """
 
 from __future__ import annotations
@@ -65,7 +60,8 @@ class DiffusedFieldConfig:
         lambda_p: value term weight (paper: 1e3), per body vertex.
         lambda_g: gradient term weight (paper: 5e-2), per body vertex.
         lambda_reg: Hessian regulariser weight (paper: 1), volume integral in metres.
-        box_scale: cube side / largest extent of the canonical body (DESIGN.md: 1.1).
+        box_scale: cube side / largest extent of the canonical body (1.1, as the reference;
+            docs/design.md §7).
         gradient_mode: ``"ls"`` (least-squares tangent gradient, exact for linear data) or
             ``"mean"`` (Eq. (3) literally); see :func:`surface_gradients`.
         max_iter: multigrid-preconditioned CG iterations at most.
@@ -356,8 +352,8 @@ def build_diffused_field(
     """Solve the diffused skinning field of ``body`` (paper A.2) in canonical space.
 
     Along-surface gradients of the 24 channels at the canonical vertices (Eq. (3)), the
-    solve of Eq. (4)-(5) on the grid of DESIGN.md section 6 (multigrid-preconditioned CG,
-    :func:`fite_core.skinning_solve.solve_field`), clip to [0, 1], renormalise.
+    solve of Eq. (4)-(5) on the grid of docs/design.md §7 (multigrid-preconditioned CG,
+    :func:`fite_core.skinning.solver.solve_field`), clip to [0, 1], renormalise.
     ``body_spec`` (``"open"`` or a path) is recorded so that checks can reload the body.
     """
     config = config or DiffusedFieldConfig()

@@ -12,8 +12,8 @@ class JointGaussianField:
     """A smooth analytic stand-in skinning field (for tests and benchmarks, not for avatars).
 
     ``w_j(x) = softmax_j(-|x - c_j|^2 / (2 sigma^2))`` with ``c_j`` the body's joints in the
-    canonical pose. Same interface as ``fite_core.skinning.SkinningField``: ``query`` and
-    ``query_with_grad`` on canonical points.
+    canonical pose. Same interface as :class:`~fite_core.skinning.diffused.SkinningField`:
+    ``query`` and ``query_with_grad`` on canonical points.
     """
 
     def __init__(self, body: BodyModel, sigma: float = 0.1) -> None:

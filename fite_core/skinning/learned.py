@@ -1,25 +1,13 @@
-"""FITE-LS: a learned skinning field trained jointly with the implicit template (SNARF-style).
+"""FITE-LS's skinning field: a network from canonical points to 24 weights (SNARF-style).
 
 The ablation of paper B.2 ("Diffused skinning"): instead of the fixed diffused field, stage one
-learns its skinning network together with the occupancy network, as SNARF does. The skinning
-network maps a canonical point to 24 weights, ``w(x_c) = softmax(scale * MLP(x_c))``; it starts
-from (is pretrained on) the minimal body's own weights.
+learns its skinning network together with the occupancy network, as SNARF does. The network
+maps a canonical point to 24 weights, ``w(x_c) = softmax(scale * MLP(x_c))``; it starts from
+(is pretrained on) the minimal body's own weights. The joint training, whose correspondences
+need implicit gradients, lives in :mod:`fite_core.template.train_ls`; a trained field is
+saved as ``RUN/skinning_field.npz`` with its config in ``RUN/skinning.toml``.
 
-Because the field now has parameters ``theta``, a canonical correspondence ``x_c`` of a posed
-point ``x_d`` (the root of ``f(x_c, theta) = LBS(x_c; w_theta(x_c)) - x_d = 0``) depends on
-``theta``. The root finder runs without gradients; the gradient comes from the implicit
-function theorem at the root::
-
-    d x_c / d theta = -J^{-1} d LBS / d theta,      d x_c / d x_d = J^{-1},
-    J = d LBS / d x_c = sum_j w_j R_j + sum_j (T_j x_c) (grad w_j)^T       [3, 3]
-
-implemented by :class:`ImplicitCorrespondence` (a ``torch.autograd.Function`` whose backward
-is exactly the two products above). :func:`train_template_ls` is stage one with this field:
-it writes the same run folder as ``fite_core.implicit_train.train_template`` (so
-``fite_core.extract.extract_run(run, out, field=load_learned_field(run))`` extracts it) plus
-``skinning.toml`` (:class:`LearnedSkinningConfig`) and ``skinning_field.npz``.
-
-Shapes: ``N`` points, ``K`` candidates, 24 joints.
+Shapes: ``N`` points, 24 joints.
 """
 
 from __future__ import annotations

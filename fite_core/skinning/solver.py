@@ -138,7 +138,7 @@ class GridSpec:
     @staticmethod
     def around(points: np.ndarray, resolution: int, scale: float = 1.1) -> GridSpec:
         """The cube centred on the bounding box of ``points [N, 3]``, side ``scale`` x its
-        largest extent (DESIGN.md section 6)."""
+        largest extent (docs/design.md §7)."""
         if resolution < 4:
             raise FiteError("grid resolution too small", field="resolution",
                             expected=">= 4", found=str(resolution))

@@ -1,13 +1,16 @@
-"""Stage one of FITE: the implicit clothed template (paper 3.1, A.1, A.4; DESIGN.md section 7).
+"""Canonical correspondences of posed points under a fixed skinning field (paper 3.1, A.1;
+docs/design.md §8).
 
-A pose-conditioned occupancy network lives in the canonical space. A posed (world-space)
-point ``x_d`` is explained by the canonical points ``x_c`` with ``LBS(x_c; w(x_c)) = x_d``,
-where ``w`` is the FIXED skinning field (the diffused field). Those correspondences are found
-by Broyden's method from several initial bones, kept when they converge, and the network's
-occupancies at all valid candidates are aggregated (a soft max in training, the max at test).
+A posed (world-space) point ``x_d`` is explained by the canonical points ``x_c`` with
+``LBS(x_c; w(x_c)) = x_d`` (:func:`fite_core.skinning.deformer.forward_skin`). Those roots are
+found by Broyden's method from several initial bones and kept when they converge; the
+occupancy network's values at all valid candidates are aggregated (a soft max in training,
+the max at test). With a learned field (FITE-LS) the roots get implicit-function-theorem
+gradients (:class:`ImplicitCorrespondence`).
 
-Because the field is fixed, a correspondence depends only on the field and the pose, never on
-the network: training searches each sample once and caches it (``implicit_train``).
+Because a fixed field makes a correspondence depend only on the field and the pose, never on
+the network, training searches each sample once and caches it
+(:mod:`fite_core.template.samples`).
 
 Shapes: ``N`` points, ``K`` candidates (initial bones) per point, 24 joints.
 """
@@ -291,7 +294,7 @@ def newton_correspondences(field: Any, xd: torch.Tensor, tfs: torch.Tensor, x0: 
     (``[M, 3]`` each; in the field's dtype, e.g. float64 for gradient checks).
 
     Returns ``(x [M, 3], residual [M])``. Stage one's training uses the Broyden search of
-    ``fite_core.implicit``; this one is for checks and small problems.
+    :func:`search_correspondences`; this one is for checks and small problems.
     """
     x = x0.detach().clone()
     with torch.no_grad():

@@ -1,4 +1,4 @@
-"""From a trained implicit template to the clothed template package (DESIGN.md section 7).
+"""From a trained implicit template to the clothed template package (docs/design.md §8).
 
 Multi-resolution marching cubes of the canonical occupancy: the network is evaluated on a
 coarse grid, then only in cells near the 0.5 level at each finer level (other values are

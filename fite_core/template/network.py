@@ -19,7 +19,7 @@ from fite_core.errors import FiteError
 
 @dataclasses.dataclass
 class NetworkConfig:
-    """The occupancy network (SNARF's shape network, DESIGN.md section 7).
+    """The occupancy network (SNARF's shape network, docs/design.md §8).
 
     ``depth`` hidden layers of ``width``, softplus (beta 100) activations, the input point and
     the pose embedding concatenated again at layer ``skip_layer``; geometric (sphere) init.

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -121,7 +122,8 @@ def ls_train_step(net: Any, field: LearnedSkinningField, opt: torch.optim.Optimi
 
 def train_template_ls(subject_dir: str | Path, run_dir: str | Path,
                       config: TemplateTrainConfig | None = None,
-                      ls_config: LearnedSkinningConfig | None = None, progress: bool = True
+                      ls_config: LearnedSkinningConfig | None = None, progress: bool = True,
+                      callback: Callable[[int, Mapping[str, float]], None] | None = None,
                       ) -> dict[str, Any]:
     """Stage one with a jointly learned skinning field (FITE-LS), into ``run_dir``.
 
@@ -131,7 +133,8 @@ def train_template_ls(subject_dir: str | Path, run_dir: str | Path,
     > 0) replace stage one's. Correspondences are searched again every step under the
     current field (only the occupancy samples are cached). Resumes from the run's checkpoint
     when both configs match it. Writes ``config.toml``, ``skinning.toml``, ``checkpoint.pt``,
-    ``log.jsonl``, ``subject.txt`` and, at the end, ``skinning_field.npz``.
+    ``log.jsonl``, ``subject.txt`` and, at the end, ``skinning_field.npz``. ``callback`` is
+    called after every step with ``(step, metrics)`` (may raise to interrupt).
 
     Returns ``{"run_dir", "step", "loss", "prep_s", "train_s", "pretrain_loss"}``.
     """
@@ -199,7 +202,7 @@ def train_template_ls(subject_dir: str | Path, run_dir: str | Path,
             desc="template-LS: training", elapsed=elapsed,
             start_info={"prep_s": prep_s, "frames": len(pools),
                         "pretrain_loss": pre_losses[-1] if pre_losses else None},
-            done_extra=lambda: {"prep_s": prep_s}, progress=progress)
+            done_extra=lambda: {"prep_s": prep_s}, callback=callback, progress=progress)
         if result.done:
             field.cpu().save(run.path / SKINNING_FIELD_FILE)
     loss = result.record.get("loss")

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import subprocess
 import sys
@@ -30,6 +29,7 @@ from bpy_extras.io_utils import ImportHelper
 from . import avatar_object
 from .preferences import missing_dependencies, runtime
 
+# fite_core.body.model.SMPL_JOINT_NAMES, spelled out: registration never imports fite_core
 JOINT_ITEMS = [(n, n, f"SMPL joint {i}") for i, n in enumerate((
     "pelvis", "L_hip", "R_hip", "spine1", "L_knee", "R_knee", "spine2", "L_ankle", "R_ankle",
     "spine3", "L_foot", "R_foot", "neck", "L_collar", "R_collar", "head", "L_shoulder",
@@ -39,7 +39,6 @@ PROFILE_ITEMS = [("tiny", "Tiny", "seconds; smoke tests"),
                  ("paper", "Paper", "the published settings (GPU)")]
 MODE_ITEMS = [("POINTS", "Points", "the avatar's point cloud, rendered as small spheres"),
               ("MESH", "Mesh", "the template-topology mesh")]
-Y_UP_TO_Z_UP = (math.pi / 2.0, 0.0, 0.0)  # body (x, y, z) -> Blender (x, -z, y)
 
 
 # ---------------------------------------------------------------- settings
@@ -95,12 +94,12 @@ def _settings(context: Any) -> FiteSceneSettings:
 
 
 def _require(modules: list[str]) -> None:
-    from fite_core.errors import FiteError
-
+    """Stop with one line naming the missing packages (an ImportError: FiteError itself may
+    be among what is missing)."""
     missing = [m for m in modules if m in missing_dependencies()]
     if missing:
-        raise FiteError("missing Python packages; see the FITE extension preferences",
-                        field="dependencies", expected="installed", found=", ".join(missing))
+        raise ImportError(f"missing Python packages: {', '.join(missing)} (install them in "
+                          "the FITE extension's preferences)")
 
 
 def _fite_error() -> type[Exception]:
@@ -125,33 +124,21 @@ class _Reporting:
 # ---------------------------------------------------------------- motion
 
 
-def find_frame_folder(path: Path) -> Path:
-    """A FITE/POP per-frame file stands for its folder of frames; anything else for itself."""
-    if path.is_dir() or path.suffix.lower() != ".npz":
-        return path
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            keys = set(data.files)
-    except Exception:
-        return path
-    if "pose" in keys and "poses" not in keys and len(list(path.parent.glob("*.npz"))) > 1:
-        return path.parent
-    return path
-
-
 def import_motion(context: Any, path: str | Path, body_spec: str = "open", frame_start: int = 1,
                   fps_mode: str = "SCENE_FROM_MOTION", ground: bool = True,
                   with_mesh: bool = True, name: str = "") -> Any:
     """Import a motion onto a new SMPL-named armature; returns the armature object.
 
-    AMASS files are Z-up and converted to body Y-up about the body's pelvis; the armature's
-    object transform then maps body Y-up to Blender Z-up (figure on the ground facing -Y).
+    The motion is retargeted to the body (``PoseSequence.retarget``: Y-up, the body's pelvis
+    on the path of the motion's pelvis, AMASS files included); the armature's object
+    transform then maps body Y-up to Blender Z-up (figure on the ground facing -Y).
     ``fps_mode``: ``SCENE_FROM_MOTION`` sets the scene fps to the motion's; ``RESAMPLE``
     resamples the motion to the scene's fps. The scene frame range is set to the motion.
     """
     from fite_core.body.files import load_body
     from fite_core.body.lbs import pose_body
     from fite_core.motion.files import load_motion
+    from fite_core.motion.source import find_frame_folder
 
     from .armature import build_body_rig, keyframe_sequence
 
@@ -160,8 +147,7 @@ def import_motion(context: Any, path: str | Path, body_spec: str = "open", frame
     seq = load_motion(find_frame_folder(Path(bpy.path.abspath(str(path)))))
     if seq.betas is not None and body.shapedirs is not None:
         body = body.with_betas(seq.betas)
-    if seq.up_axis == "z":
-        seq = seq.to_y_up(body.joints[0])
+    seq = seq.retarget(body.joints[0])  # Y-up, the body's pelvis on the motion's path
     if fps_mode == "RESAMPLE":
         seq = seq.resample(scene.render.fps / scene.render.fps_base)
     else:
@@ -448,29 +434,6 @@ def read_log(job: TrainingJob) -> None:
             job.total = int(rec.get("total", job.total))
 
 
-def loss_curve_pixels(steps: list[int], losses: list[float], width: int = 256,
-                      height: int = 128) -> np.ndarray:
-    """A loss curve (log scale) as RGBA pixels ``[height, width, 4]``, row 0 at the top."""
-    img = np.zeros((height, width, 4), np.float32)
-    img[..., :3], img[..., 3] = 0.08, 1.0
-    img[height // 2, :, :3] = 0.15
-    vals = np.log10(np.maximum(np.asarray(losses, np.float64), 1e-12))
-    if len(vals) < 2:
-        return img
-    x = np.asarray(steps, np.float64)
-    xs = (x - x.min()) / max(x.max() - x.min(), 1e-9) * (width - 1)
-    lo, hi = vals.min(), vals.max()
-    ys = (1.0 - (vals - lo) / max(hi - lo, 1e-9)) * (height - 1)
-    px = np.arange(width)
-    yi = np.interp(px, xs, ys)
-    for c in range(width):
-        y0 = int(round(yi[c]))
-        y1 = int(round(yi[c - 1])) if c else y0
-        a, b = sorted((y0, y1))
-        img[a:b + 1, c, :3] = (0.95, 0.6, 0.15)
-    return img
-
-
 def set_image(name: str, rgba: np.ndarray) -> Any:
     """Create or update a generated image from ``rgba [H,W,4]`` (row 0 = top)."""
     h, w = rgba.shape[:2]
@@ -495,6 +458,8 @@ def poll_training() -> float | None:
     status.run_dir = str(job.run_dir)
     status.elapsed = time.time() - job.started
     if job.steps:
+        from fite_core.eval.pictures import loss_curve_pixels
+
         status.step, status.total, status.loss = job.steps[-1], job.total, job.losses[-1]
         set_image("FITE Loss", loss_curve_pixels(job.steps, job.losses))
     rc = job.process.poll()
@@ -586,25 +551,18 @@ def _template_source(context: Any) -> tuple[Any, Any]:
     raise ValueError("select a FITE avatar object or set a template file")
 
 
-def weight_colors(values: np.ndarray) -> np.ndarray:
-    """A blue-white-red ramp ``[N, 4]`` of values in [0, 1]."""
-    v = np.clip(np.asarray(values, np.float32), 0.0, 1.0)[:, None]
-    blue, white, red = (np.array(c, np.float32) for c in ((0.05, 0.15, 0.8), (1, 1, 1),
-                                                          (0.85, 0.1, 0.05)))
-    rgb = np.where(v < 0.5, blue + (white - blue) * (v * 2), white + (red - white) * (v * 2 - 1))
-    return np.concatenate([rgb, np.ones_like(v)], 1)
-
-
 def show_template(context: Any, template: Any, name: str = "FITE Template") -> Any:
     """The canonical template mesh (Y-up body space, rotated to Z-up) with one float
     attribute per joint weight (``w_<joint>``)."""
+    from fite_core.geometry.axes import Y_UP_TO_Z_UP_EULER
+
     mesh = avatar_object.new_faces_mesh(name, template.mesh_vertices, template.mesh_faces)
     w = np.asarray(template.mesh_weights, np.float32)
     for j, (jname, _, _) in enumerate(JOINT_ITEMS):
         attr = mesh.attributes.new(f"w_{jname}", "FLOAT", "POINT")
         attr.data.foreach_set("value", np.ascontiguousarray(w[:, j]))
     obj = bpy.data.objects.new(name, mesh)
-    obj.rotation_euler = Y_UP_TO_Z_UP
+    obj.rotation_euler = Y_UP_TO_Z_UP_EULER
     obj["fite_template"] = True
     context.collection.objects.link(obj)
     return obj
@@ -612,6 +570,8 @@ def show_template(context: Any, template: Any, name: str = "FITE Template") -> A
 
 def color_by_joint(obj: Any, joint: str) -> None:
     """Colour a template object by the skinning weight of ``joint``."""
+    from fite_core.eval.pictures import weight_colors
+
     mesh = obj.data
     attr = mesh.attributes.get(f"w_{joint}")
     if attr is None:
@@ -659,31 +619,6 @@ class FITE_OT_template_weights(_Reporting, bpy.types.Operator):
         return {"FINISHED"}
 
 
-def field_slice_pixels(field: Any, template: Any, joint: int, axis: str, offset: float,
-                       res: int = 128) -> np.ndarray:
-    """A slice of a skinning field through the canonical body's centre as RGBA
-    ``[res, res, 4]``: the weight of ``joint`` (ramp), body outline in black."""
-    import torch
-
-    verts = np.asarray(template.body_vertices, np.float32)
-    lo, hi = verts.min(0), verts.max(0)
-    centre, half = (lo + hi) / 2, float((hi - lo).max()) * 0.55
-    a = {"X": 0, "Y": 1, "Z": 2}[axis]
-    u_ax, v_ax = [i for i in range(3) if i != a][0], [i for i in range(3) if i != a][1]
-    if a == 1:
-        u_ax, v_ax = 0, 2
-    g = np.linspace(-half, half, res, dtype=np.float32)
-    uu, vv = np.meshgrid(g, g[::-1])
-    pts = np.tile(centre, (res * res, 1)).astype(np.float32)
-    pts[:, u_ax] += uu.reshape(-1)
-    pts[:, v_ax] += vv.reshape(-1)
-    pts[:, a] += offset
-    with torch.no_grad():
-        w = field.query(torch.as_tensor(pts))
-    vals = np.asarray(w[..., joint].reshape(res, res).cpu().numpy(), np.float32)
-    return weight_colors(vals.reshape(-1)).reshape(res, res, 4)
-
-
 class FITE_OT_field_slice(_Reporting, bpy.types.Operator):
     """An image of a slice of the skinning field (weight of the chosen joint)"""
 
@@ -692,6 +627,7 @@ class FITE_OT_field_slice(_Reporting, bpy.types.Operator):
 
     def _run(self, context):
         _require(["torch", "fite_core"])
+        from fite_core.eval.pictures import field_slice_image
         from fite_core.skinning.diffused import SkinningField
 
         s = _settings(context)
@@ -700,25 +636,9 @@ class FITE_OT_field_slice(_Reporting, bpy.types.Operator):
         template, _ = _template_source(context)
         field = SkinningField.load(bpy.path.abspath(s.field_path))
         j = [n for n, _, _ in JOINT_ITEMS].index(s.joint)
-        set_image("FITE Field Slice", field_slice_pixels(field, template, j, s.slice_axis,
-                                                         s.slice_offset))
+        set_image("FITE Field Slice", field_slice_image(field, template.body_vertices, j,
+                                                        s.slice_axis, s.slice_offset))
         return {"FINISHED"}
-
-
-def posmap_pixels(posmaps: np.ndarray) -> list[np.ndarray]:
-    """Four posmaps ``[4,3,H,W]`` -> four RGBA images (positions normalised to [0,1] over the
-    covered pixels; uncovered pixels black)."""
-    out = []
-    pm = np.asarray(posmaps, np.float32)
-    covered = np.abs(pm).sum(1) > 0
-    vals = pm.transpose(0, 2, 3, 1)[covered]
-    lo = vals.min(0) if len(vals) else np.zeros(3)
-    hi = vals.max(0) if len(vals) else np.ones(3)
-    for k in range(pm.shape[0]):
-        rgb = (pm[k].transpose(1, 2, 0) - lo) / np.maximum(hi - lo, 1e-9)
-        rgb[~covered[k]] = 0.0
-        out.append(np.concatenate([rgb, np.ones(rgb.shape[:2] + (1,), np.float32)], 2))
-    return out
 
 
 class FITE_OT_posmaps(_Reporting, bpy.types.Operator):
@@ -733,23 +653,12 @@ class FITE_OT_posmaps(_Reporting, bpy.types.Operator):
         arm = avatar_object.armature_of(obj)
         if live is None or arm is None:
             raise ValueError(f"{obj.name}: its avatar or armature is not available")
+        from fite_core.eval.pictures import posmap_pictures
+
         pose, _ = avatar_object.current_pose(arm)
-        for k, img in enumerate(posmap_pixels(live.avatar.posmaps(pose))):
+        for k, img in enumerate(posmap_pictures(live.avatar.posmaps(pose))):
             set_image(f"FITE Posmap {k}", img)
         return {"FINISHED"}
-
-
-def pca_colors(features: np.ndarray) -> np.ndarray:
-    """First three principal components of ``features [N, C]`` as RGBA ``[N, 4]`` in [0,1]."""
-    f = np.asarray(features, np.float64)
-    f = f - f.mean(0)
-    _, _, vt = np.linalg.svd(f, full_matrices=False)
-    proj = f @ vt[:3].T
-    if proj.shape[1] < 3:
-        proj = np.pad(proj, ((0, 0), (0, 3 - proj.shape[1])))
-    lo, hi = np.percentile(proj, 2, 0), np.percentile(proj, 98, 0)
-    rgb = np.clip((proj - lo) / np.maximum(hi - lo, 1e-12), 0, 1)
-    return np.concatenate([rgb, np.ones((len(rgb), 1))], 1).astype(np.float32)
 
 
 class FITE_OT_features_pca(_Reporting, bpy.types.Operator):
@@ -760,6 +669,9 @@ class FITE_OT_features_pca(_Reporting, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     def _run(self, context):
+        from fite_core.eval.pictures import pca_colors
+        from fite_core.geometry.axes import Y_UP_TO_Z_UP_EULER
+
         obj = _active_avatar(context)
         live = avatar_object.live_avatar(obj)
         av = live.avatar if live else None
@@ -773,7 +685,7 @@ class FITE_OT_features_pca(_Reporting, bpy.types.Operator):
         col = mesh.color_attributes.new("fite_pca", "FLOAT_COLOR", "POINT")
         col.data.foreach_set("color", pca_colors(f).reshape(-1))
         pobj = bpy.data.objects.new("FITE Features", mesh)
-        pobj.rotation_euler = Y_UP_TO_Z_UP
+        pobj.rotation_euler = Y_UP_TO_Z_UP_EULER
         context.collection.objects.link(pobj)
         avatar_object.add_points_modifier(pobj)
         return {"FINISHED"}

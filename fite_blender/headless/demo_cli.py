@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from fite_blender.demo import default_avatar_dir, retrain, run_demo
+    from fite_blender.headless.demo import default_avatar_dir, retrain, run_demo
     from fite_core.cli.output import print_json
 
     t0 = time.perf_counter()

@@ -46,7 +46,7 @@ TORCH_CPU_INDEX = "https://download.pytorch.org/whl/cpu"
 
 
 def addon_package() -> str:
-    """The extension's package name (``bl_ext.<repo>.fite``, or ``fite_blender`` from a
+    """The extension's package name (``bl_ext.<repo>.fite``, or ``fite_blender.addon`` from a
     checkout)."""
     return __name__.rpartition(".")[0]
 

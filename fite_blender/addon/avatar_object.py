@@ -10,28 +10,30 @@ at the current frame, rewritten by a ``frame_change_post`` handler:
 
 Coordinates stay in body space (Y-up): the object is parented to the armature with an
 identity local transform, so it inherits exactly the armature's Y-up -> Z-up rotation.
-Results are cached per frame (with the pose they were computed for, so an edited pose is
-recomputed) in a byte-bounded LRU: scrubbing back is a copy, not an inference.
+Results are cached per frame by :class:`fite_core.avatar.live.LiveAvatar` (with the pose
+they were computed for, so an edited pose is recomputed): scrubbing back is a copy, not an
+inference.
 
-The Python avatar objects live in :class:`fite_blender.preferences.Runtime` (``live``),
+The live avatars live in the extension's :class:`.preferences.Runtime` (``live``),
 keyed by the object's ``fite_uid`` custom property; after a file load the avatar is reloaded
 from the object's ``fite_run_dir`` the first time the handler meets it.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import time
 import uuid
-from collections import OrderedDict
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 import bpy
 import numpy as np
 from bpy.app.handlers import persistent
 
 from .preferences import runtime
+
+if TYPE_CHECKING:
+    from fite_core.avatar.live import AvatarLike, LiveAvatar
 
 UID_PROP = "fite_uid"
 RUN_PROP = "fite_run_dir"
@@ -42,86 +44,6 @@ NORMAL_ATTR = "fite_normal"
 NODE_GROUP = "FITE Mesh to Points"
 MATERIAL = "FITE Points"
 DEFAULT_RADIUS = 0.004
-DEFAULT_CACHE_MB = 1024.0
-
-
-class AvatarLike(Protocol):
-    """What the live object needs of an avatar (``fite_core.avatar.Avatar`` has it)."""
-
-    mesh_faces: np.ndarray
-
-    def pose(self, poses: np.ndarray, transl: np.ndarray, points: int | None = None
-             ) -> tuple[np.ndarray, np.ndarray]: ...
-
-    def pose_mesh(self, poses: np.ndarray, transl: np.ndarray) -> np.ndarray: ...
-
-
-@dataclasses.dataclass
-class LiveAvatar:
-    """A loaded avatar bound to one Blender object, with its per-frame cache.
-
-    ``cache[frame] = (pose [72], transl [3], points [N,3], normals [N,3] | None)``.
-    """
-
-    avatar: Any
-    run_dir: str
-    mode: str
-    num_points: int | None
-    cache: OrderedDict = dataclasses.field(default_factory=OrderedDict)
-    cache_bytes: int = 0
-    max_cache_bytes: int = int(DEFAULT_CACHE_MB * 2**20)
-    hits: int = 0
-    misses: int = 0
-    last_eval_s: float = 0.0
-    last_handler_s: float = 0.0
-
-    def evaluate(self, pose: np.ndarray, transl: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Avatar output for one pose: ``(points [N,3], normals [N,3] | None)`` float32."""
-        t0 = time.perf_counter()
-        poses = np.asarray(pose, np.float32).reshape(1, 72)
-        trans = np.asarray(transl, np.float32).reshape(1, 3)
-        if self.mode == "MESH":
-            pts, nrm = np.asarray(self.avatar.pose_mesh(poses, trans))[0], None
-        else:
-            p, n = self.avatar.pose(poses, trans, points=self.num_points)
-            pts, nrm = np.asarray(p)[0], np.asarray(n)[0]
-        self.last_eval_s = time.perf_counter() - t0
-        return (np.ascontiguousarray(pts, np.float32),
-                None if nrm is None else np.ascontiguousarray(nrm, np.float32))
-
-    def lookup(self, frame: int, pose: np.ndarray, transl: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Cached :meth:`evaluate` for ``frame`` (recomputed when the pose changed)."""
-        hit = self.cache.get(frame)
-        if hit is not None and np.array_equal(hit[0], pose) and np.array_equal(hit[1], transl):
-            self.cache.move_to_end(frame)
-            self.hits += 1
-            return hit[2], hit[3]
-        self.misses += 1
-        pts, nrm = self.evaluate(pose, transl)
-        self.store(frame, pose, transl, pts, nrm)
-        return pts, nrm
-
-    def store(self, frame: int, pose: np.ndarray, transl: np.ndarray, pts: np.ndarray,
-              nrm: np.ndarray | None) -> None:
-        old = self.cache.pop(frame, None)
-        if old is not None:
-            self.cache_bytes -= _entry_bytes(old)
-        entry = (np.array(pose, np.float32), np.array(transl, np.float32), pts, nrm)
-        self.cache[frame] = entry
-        self.cache_bytes += _entry_bytes(entry)
-        while self.cache_bytes > self.max_cache_bytes and len(self.cache) > 1:
-            _, dropped = self.cache.popitem(last=False)
-            self.cache_bytes -= _entry_bytes(dropped)
-
-    def clear(self) -> None:
-        self.cache.clear()
-        self.cache_bytes = 0
-
-
-def _entry_bytes(entry: tuple) -> int:
-    return sum(a.nbytes for a in entry if a is not None)
 
 
 # ------------------------------------------------------------------ loading
@@ -157,6 +79,8 @@ def live_avatar(obj: Any) -> LiveAvatar | None:
         print(f"FITE: cannot reload avatar for {obj.name!r} from {run_dir}: {exc}")
         rt.live[uid + ":failed"] = run_dir
         return None
+    from fite_core.avatar.live import LiveAvatar
+
     n = int(obj.get(POINTS_PROP, 0)) or None
     live = LiveAvatar(avatar, run_dir, str(obj.get(MODE_PROP, "POINTS")), n)
     rt.live[uid] = live
@@ -238,6 +162,8 @@ def write_geometry(obj: Any, points: np.ndarray, normals: np.ndarray | None) -> 
 
 
 def new_points_mesh(name: str, points: np.ndarray, normals: np.ndarray | None) -> Any:
+    """A mesh of vertices only, ``points [N,3]``, with ``normals [N,3]`` (when given) as the
+    ``fite_normal`` point attribute, filled in bulk."""
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(len(points))
     mesh.vertices.foreach_set("co", np.ascontiguousarray(points, np.float32).reshape(-1))
@@ -249,16 +175,19 @@ def new_points_mesh(name: str, points: np.ndarray, normals: np.ndarray | None) -
 
 
 def new_faces_mesh(name: str, vertices: np.ndarray, faces: np.ndarray) -> Any:
-    """A triangle mesh from ``vertices [V,3]`` and ``faces [F,3]``, filled in bulk."""
+    """A mesh from ``vertices [V,3]`` and polygons of one size ``faces [F,k]`` (triangles,
+    quads), filled in bulk; edges computed, validated."""
+    faces = np.asarray(faces)
     verts = np.ascontiguousarray(vertices, np.float32).reshape(-1, 3)
-    tris = np.ascontiguousarray(faces, np.int32).reshape(-1, 3)
+    polys = np.ascontiguousarray(faces, np.int32).reshape(len(faces), -1)
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(len(verts))
     mesh.vertices.foreach_set("co", verts.reshape(-1))
-    mesh.loops.add(tris.size)
-    mesh.loops.foreach_set("vertex_index", tris.reshape(-1))
-    mesh.polygons.add(len(tris))
-    mesh.polygons.foreach_set("loop_start", np.arange(0, tris.size, 3, dtype=np.int32))
+    mesh.loops.add(polys.size)
+    mesh.loops.foreach_set("vertex_index", polys.reshape(-1))
+    mesh.polygons.add(len(polys))
+    mesh.polygons.foreach_set("loop_start",
+                              np.arange(0, polys.size, max(polys.shape[1], 1), dtype=np.int32))
     mesh.update(calc_edges=True)
     mesh.validate()
     return mesh
@@ -271,7 +200,8 @@ def add_points_modifier(obj: Any, radius: float = DEFAULT_RADIUS) -> Any:
 
 
 def current_pose(armature: Any) -> tuple[np.ndarray, np.ndarray]:
-    """``(pose [72], transl [3])`` of the armature now, body frame (A's ``read_pose``)."""
+    """``(pose [72], transl [3])`` float32 of the armature now, body frame
+    (:func:`.armature.read_pose`)."""
     from .armature import read_pose
 
     pose, transl = read_pose(armature)
@@ -295,8 +225,10 @@ def create_avatar_object(
     The object is linked to the active collection, parented to the armature with an
     identity local transform, and shows the armature's current pose.
     """
-    if mode not in ("POINTS", "MESH"):
-        raise ValueError(f"mode must be POINTS or MESH, found {mode!r}")
+    from fite_core.avatar.live import MODES, LiveAvatar
+
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, found {mode!r}")
     live = LiveAvatar(avatar, str(run_dir), mode, points)
     pose, transl = current_pose(armature)
     pts, nrm = live.evaluate(pose, transl)

@@ -1,13 +1,14 @@
 """Headless entry: build a scene (motion + avatar), save it, optionally render frames.
 
-    python -m fite_blender.batch --avatar RUN --motion FILE --out scene.blend \
+    python -m fite_blender.headless.batch --avatar RUN --motion FILE --out scene.blend \
         [--render DIR --frames a:b] [--mode points|mesh] [--points N] [--body open]
-    blender -b -P fite_blender/batch.py -- --avatar RUN --motion FILE --out scene.blend
-    python -m fite_blender.batch --avatar RUN --motion FILE --bench [--bench-frames N]
+    blender -b -P fite_blender/headless/batch.py -- --avatar RUN --motion FILE --out scene.blend
+    python -m fite_blender.headless.batch --avatar RUN --motion FILE --bench [--bench-frames N]
 
 ``--bench`` prints JSON lines: the live handler's per-frame cost (armature read, inference,
 geometry write) beside fite_core's bare inference for the same poses, in the same run.
-Errors: exit status 2 and one line on stderr.
+Errors: exit status 2 and one line on stderr. The scene is built by the extension
+(:mod:`fite_blender.addon`, registered from the checkout for the run).
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+
+PROG = "fite_blender.headless.batch"
 
 
 def parse_frames(text: str) -> tuple[int, int]:
@@ -34,7 +37,7 @@ def parse_frames(text: str) -> tuple[int, int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fite_blender.batch",
+    p = argparse.ArgumentParser(prog=PROG,
                                 description="Build (and render) a FITE avatar scene headless.")
     p.add_argument("--avatar", required=True, help="stage-two run folder")
     p.add_argument("--motion", required=True,
@@ -103,7 +106,7 @@ def render_frames(scene: Any, out_dir: Path, frames: tuple[int, int]) -> list[st
 
 def bench(context: Any, obj: Any, frames: int) -> list[dict]:
     """Per-frame live handler cost vs bare inference on the same poses, same process."""
-    from . import avatar_object
+    from fite_blender.addon import avatar_object
 
     scene = context.scene
     live = avatar_object.live_avatar(obj)
@@ -142,11 +145,11 @@ def run(args: argparse.Namespace) -> int:
         raise FiteError("not a stage-two run folder (no checkpoint.pt)", path=args.avatar)
     import bpy
 
-    import fite_blender
-    from fite_blender import operators
+    from fite_blender import addon
+    from fite_blender.addon import operators
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    fite_blender.register()
+    addon.register()
     try:
         context = bpy.context
         arm = operators.import_motion(context, args.motion, args.body)
@@ -171,14 +174,14 @@ def run(args: argparse.Namespace) -> int:
         if not args.bench:
             print(json.dumps(info), flush=True)
     finally:
-        fite_blender.unregister()
+        addon.unregister()
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(blender_argv(argv) if argv is None else argv)
     if not (args.out or args.render or args.bench):
-        print("fite_blender.batch: error: give --out, --render or --bench", file=sys.stderr)
+        print(f"{PROG}: error: give --out, --render or --bench", file=sys.stderr)
         return 2
     try:
         return run(args)
@@ -189,14 +192,14 @@ def main(argv: list[str] | None = None) -> int:
             FiteError = RuntimeError  # noqa: N806
         kind = "" if isinstance(exc, FiteError | ValueError | OSError) else \
             f"{type(exc).__name__}: "
-        print(f"fite_blender.batch: error: {kind}{exc}", file=sys.stderr)
+        print(f"{PROG}: error: {kind}{exc}", file=sys.stderr)
         return 2
 
 
 if __name__ == "__main__":
-    if __package__ in (None, ""):  # blender -b -P fite_blender/batch.py -- ...
-        sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-        from fite_blender.batch import main as _main
+    if __package__ in (None, ""):  # blender -b -P fite_blender/headless/batch.py -- ...
+        sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+        from fite_blender.headless.batch import main as _main
 
         sys.exit(_main(blender_argv()))
     sys.exit(main())

@@ -1,10 +1,10 @@
 """Bake a live avatar object to files that play back without fite_core.
 
 For every frame of a range: set the frame (the live handler poses the avatar), read the
-object's vertices (object space = body space) and normals. At the end: one PC2 point
-cache (``fite_core.pointcache.write_pc2``) driving a Mesh Cache modifier on a copy of the
-object, which has no handler; optionally
-one PLY per frame (points + normals) and an Alembic file of the baked copy.
+object's vertices (object space = body space) and normals. At the end: one PC2 point cache
+(:func:`fite_core.geometry.pointcache.write_pc2`) driving a Mesh Cache modifier on a copy
+of the object, which has no handler; optionally one PLY per frame (points + normals) and an
+Alembic file of the baked copy.
 
 A :class:`BakeJob` bakes one frame per :meth:`BakeJob.step`, so the modal operator keeps
 Blender responsive and Esc can cancel between frames; background mode loops directly.
@@ -35,7 +35,7 @@ def write_pc2(path: str | Path, frames: np.ndarray, start: float = 0.0,
     from fite_core.geometry.pointcache import write_pc2 as core_write
 
     core_write(path, frames, start=start, sample_rate=sample_rate)
-    return "fite_core.pointcache"
+    return "fite_core.geometry.pointcache"
 
 
 def write_ply_points(path: str | Path, points: np.ndarray, normals: np.ndarray | None) -> None:

@@ -121,11 +121,12 @@ def export_avatar(run_dir: Path, subject_dir: Path, out_dir: Path, recipe: DemoR
 
 
 def _split_names(subject_dir: Path, kind: str) -> list[str]:
+    from fite_core.data.splits import SPLITS_FILE
     from fite_core.fileio import read_toml
 
-    splits = read_toml(subject_dir / "splits.toml")
+    splits = read_toml(subject_dir / SPLITS_FILE)
     if kind not in splits:
-        raise FiteError("missing split list", path=subject_dir / "splits.toml", field=kind)
+        raise FiteError("missing split list", path=subject_dir / SPLITS_FILE, field=kind)
     return [str(n) for n in splits[kind]]
 
 
@@ -245,7 +246,7 @@ def set_point_radius(radius: float) -> None:
     """Set the Radius default of the extension's Mesh-to-Points node group."""
     import bpy
 
-    from fite_blender.avatar_object import NODE_GROUP
+    from fite_blender.addon.avatar_object import NODE_GROUP
 
     group = bpy.data.node_groups.get(NODE_GROUP)
     if group is not None:
@@ -261,10 +262,11 @@ def run_demo(avatar_dir: Path, out_dir: Path, strip_frames: int = 4, samples: in
     """Pose the avatar with its held-out motion in headless Blender and write the outputs."""
     import bpy
 
-    import fite_blender
-    from fite_blender import batch, operators
-    from fite_blender.avatar_object import avatar_objects
-    from fite_blender.bake import BakeJob, BakeSettings
+    from fite_blender import addon
+    from fite_blender.addon import operators
+    from fite_blender.addon.avatar_object import avatar_objects
+    from fite_blender.addon.bake import BakeJob, BakeSettings
+    from fite_blender.headless import batch
     from fite_core.avatar.model import Avatar
     from fite_core.body.files import load_body
     from fite_core.motion.files import save_amass_npz
@@ -286,7 +288,7 @@ def run_demo(avatar_dir: Path, out_dir: Path, strip_frames: int = 4, samples: in
     save_amass_npz(motion_path, seq, root_joint=body.joints[0])
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    fite_blender.register()
+    addon.register()
     try:
         context = bpy.context
         scene = context.scene
@@ -324,7 +326,7 @@ def run_demo(avatar_dir: Path, out_dir: Path, strip_frames: int = 4, samples: in
                 mod.filepath = bpy.path.relpath(mod.filepath)
         bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     finally:
-        fite_blender.unregister()
+        addon.unregister()
     metrics = score(Avatar.load(avatar_dir), holdout)
     metrics_path = out_dir / "metrics.json"
     metrics_path.write_text(json.dumps(metrics, indent=2) + "\n")

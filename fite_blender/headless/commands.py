@@ -11,8 +11,9 @@ COMMAND_MODULES: tuple[str, ...] = ("synth_cli", "extension_cli", "demo_cli")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``synth``, ``build-extension`` and ``demo`` command groups to ``sub``."""
     for name in COMMAND_MODULES:
-        modname = f"fite_blender.{name}"
+        modname = f"{__package__}.{name}"
         if importlib.util.find_spec(modname) is None:
             continue
         importlib.import_module(modname).register(sub)

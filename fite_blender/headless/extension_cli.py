@@ -2,16 +2,18 @@
 
 Layout of the zip (what Blender's installer expects of an add-on extension)::
 
-    blender_manifest.toml          the top-level manifest, plus a ``wheels`` entry
-    __init__.py, operators.py ...  the fite_blender modules = the extension's package
+    blender_manifest.toml          the repository's blender_manifest.toml + a wheels entry
+    __init__.py, operators.py ...  every file of fite_blender/addon/ = the extension's package
     wheels/fite_core-<v>-py3-none-any.whl
 
 ``fite_core`` travels as a wheel rather than as a sub-package: it imports itself by
-absolute name (``from fite_core.lbs import ...``), and a wheel listed in the manifest is
-Blender's own way to put such a package on ``sys.path`` (Blender unpacks it into the
-extensions' shared site-packages when the extension is enabled; no network, no pip).
-torch, scipy, trimesh and the rest are not bundled: they are large, per-platform builds;
-the preferences install them (pip) or point at an existing environment.
+absolute name (``from fite_core.body.lbs import ...``), and a wheel listed in the manifest
+is Blender's own way to put such a package on ``sys.path`` (Blender unpacks it into the
+extensions' shared site-packages when the extension is enabled; no network, no pip). The
+wheel holds every file of ``fite_core`` (the assets included: the open body and the shipped
+demo avatar), without ``__pycache__``. torch, scipy, trimesh and the rest are not bundled:
+they are large, per-platform builds; the preferences install them (pip) or point at an
+existing environment.
 
 This module never imports ``bpy``.
 """
@@ -31,24 +33,27 @@ from fite_core.errors import FiteError
 from fite_core.fileio import write_bytes_atomic
 
 MANIFEST = "blender_manifest.toml"
-# Files of fite_blender that only the command line uses: left out of the extension.
-CLI_ONLY = frozenset({"commands.py", "extension_cli.py"})
-DATA_SUFFIXES = frozenset({".py", ".toml", ".md", ".npz", ".json"})
+ADDON_DIR = Path("fite_blender") / "addon"
 # A fixed timestamp keeps the zip byte-identical between builds of the same tree.
 ZIP_DATE = (2024, 1, 1, 0, 0, 0)
+# Blender's limit on its one-line manifest texts (tagline, permission reasons).
+TERSE_MAX = 64
 
 
 def repo_root() -> Path:
-    """The checkout holding ``blender_manifest.toml``, ``fite_core/`` and ``fite_blender/``."""
-    return Path(__file__).resolve().parent.parent
+    """The checkout holding ``fite_core/`` and ``fite_blender/addon/``."""
+    return Path(__file__).resolve().parents[2]
 
 
-def _package_files(pkg_dir: Path, skip: frozenset[str] = frozenset()) -> list[Path]:
+def package_files(pkg_dir: Path) -> list[Path]:
+    """Every file under ``pkg_dir``, sorted, except ``__pycache__``, compiled files and
+    hidden (dot) files or folders."""
     files = []
     for p in sorted(pkg_dir.rglob("*")):
-        if not p.is_file() or "__pycache__" in p.parts or p.name.startswith("."):
+        rel = p.relative_to(pkg_dir).parts
+        if not p.is_file() or "__pycache__" in rel or any(n.startswith(".") for n in rel):
             continue
-        if p.suffix not in DATA_SUFFIXES or p.relative_to(pkg_dir).as_posix() in skip:
+        if p.suffix in (".pyc", ".pyo"):
             continue
         files.append(p)
     return files
@@ -68,7 +73,7 @@ def build_fite_core_wheel(root: Path, version: str) -> tuple[str, bytes]:
         raise FiteError("fite_core package not found", path=pkg)
     dist = f"fite_core-{version}.dist-info"
     entries: list[tuple[str, bytes]] = [
-        (p.relative_to(root).as_posix(), p.read_bytes()) for p in _package_files(pkg)]
+        (p.relative_to(root).as_posix(), p.read_bytes()) for p in package_files(pkg)]
     metadata = (f"Metadata-Version: 2.1\nName: fite_core\nVersion: {version}\n"
                 "Summary: FITE implicit-template clothed human avatars (library)\n"
                 "License: GPL-3.0-or-later\nRequires-Python: >=3.11\n")
@@ -89,8 +94,22 @@ def build_fite_core_wheel(root: Path, version: str) -> tuple[str, bytes]:
     return f"fite_core-{version}-py3-none-any.whl", buf.getvalue()
 
 
+def _terse_problem(text: object) -> str | None:
+    """Why Blender's validator would refuse ``text`` as a one-line manifest text, or None."""
+    if not isinstance(text, str) or not text.strip():
+        return "a non-empty string"
+    if len(text) > TERSE_MAX:
+        return f"<= {TERSE_MAX} characters"
+    if not (text[-1].isalnum() or text[-1] in ")]}"):
+        return "no trailing punctuation"
+    return None
+
+
 def read_manifest(path: Path) -> dict:
-    """Parse and check the fields Blender requires; a :class:`FiteError` names the field."""
+    """Parse and check the fields Blender requires; a :class:`FiteError` names the field.
+
+    The one-line texts (``tagline``, each ``[permissions]`` reason) are held to Blender's
+    rules (at most 64 characters, ending in a letter, digit or closing bracket)."""
     if not path.exists():
         raise FiteError("extension manifest not found", path=path)
     try:
@@ -104,11 +123,17 @@ def read_manifest(path: Path) -> dict:
     if data["type"] != "add-on":
         raise FiteError("wrong extension type", path=path, field="type", expected="add-on",
                         found=str(data["type"]))
-    if len(data["tagline"]) > 64 or not (data["tagline"][-1].isalnum()
-                                        or data["tagline"][-1] in ")]}"):
-        raise FiteError("tagline rejected by Blender", path=path, field="tagline",
-                        expected="<= 64 characters, no trailing punctuation",
-                        found=repr(data["tagline"]))
+    permissions = data.get("permissions", {})
+    if not isinstance(permissions, dict):
+        raise FiteError("wrong type", path=path, field="permissions",
+                        expected="a table of reasons", found=type(permissions).__name__)
+    texts = {"tagline": data["tagline"],
+             **{f"permissions.{k}": v for k, v in permissions.items()}}
+    for field, text in texts.items():
+        problem = _terse_problem(text)
+        if problem is not None:
+            raise FiteError("rejected by Blender's manifest rules", path=path, field=field,
+                            expected=problem, found=repr(text))
     if "wheels" in data:
         raise FiteError("the wheels entry is written by build-extension", path=path,
                         field="wheels", expected="absent in the source manifest")
@@ -127,6 +152,7 @@ def _manifest_with_wheels(text: str, wheels: list[str]) -> str:
 def build_extension(out_dir: str | Path, root: str | Path | None = None) -> Path:
     """Write ``<out_dir>/fite-<version>.zip`` and return its path."""
     root = Path(root) if root is not None else repo_root()
+    addon_dir = root / ADDON_DIR
     manifest_path = root / MANIFEST
     manifest = read_manifest(manifest_path)
     version = str(manifest["version"])
@@ -140,13 +166,12 @@ def build_extension(out_dir: str | Path, root: str | Path | None = None) -> Path
     wheel_rel = f"wheels/{wheel_name}"
     text = _manifest_with_wheels(manifest_path.read_text("utf-8"), [f"./{wheel_rel}"])
     tomllib.loads(text)  # still valid TOML
-    addon_dir = root / "fite_blender"
     if not (addon_dir / "__init__.py").exists():
-        raise FiteError("fite_blender package not found", path=addon_dir)
+        raise FiteError("extension package not found", path=addon_dir)
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as zf:
         _zip_write(zf, MANIFEST, text.encode("utf-8"))
-        for p in _package_files(addon_dir, CLI_ONLY):
+        for p in package_files(addon_dir):
             _zip_write(zf, p.relative_to(addon_dir).as_posix(), p.read_bytes())
         _zip_write(zf, wheel_rel, wheel_bytes)
     out = Path(out_dir) / f"{manifest['id']}-{version}.zip"
@@ -167,8 +192,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("build-extension", help="build the Blender extension zip",
-                       description="Zip blender_manifest.toml, the fite_blender add-on "
-                                   "modules and a fite_core wheel into an extension package "
+                       description="Zip fite_blender/addon/ (the extension with its "
+                                   "manifest) and a fite_core wheel into an extension package "
                                    "that Blender's 'Install from Disk' accepts.")
     p.add_argument("--out", default="dist", help="output folder (default dist/)")
     p.add_argument("--root", default=None, help="repository root (default: this checkout)")
