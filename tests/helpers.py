@@ -1,13 +1,30 @@
-"""Shared test helpers: small bodies, subjects and runs that exercise the real code paths."""
+"""Shared test helpers: small bodies, subjects, runs and files that exercise the real code paths.
+
+Bodies: :func:`toy_body` (random points, no shape), :func:`sphere_body` (a closed sphere with
+smooth weights), :func:`procedural_body` and :func:`stand_in_body` (crude humanoids).
+Subjects: :func:`write_subject` writes any frames as a subject folder; :func:`posed_frames`
+makes frames whose scans are a posed body; :func:`write_posed_subject` (random poses) and
+:func:`write_ball_subject` (sphere scans) combine them. Runs: :func:`untrained_avatar_run`;
+the trained tiny stage-two run is the session fixture ``tiny_avatar`` of ``conftest.py``.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import torch
 
 from fite_core.body.model import SMPL_PARENTS, BodyModel
+from fite_core.data.subject import ScanFrame
 from fite_core.geometry.mesh import largest_components
+
+# ------------------------------------------------------------------ bodies
 
 _TOY_JOINTS = np.array([
     (0, 0, 0), (0.07, -0.09, 0), (-0.07, -0.09, 0), (0, 0.11, 0), (0.11, -0.47, 0),
@@ -16,13 +33,46 @@ _TOY_JOINTS = np.array([
     (0, 0.59, 0.03), (0.18, 0.43, 0), (-0.18, 0.43, 0), (0.44, 0.41, -0.02), (-0.44, 0.41, -0.02),
     (0.7, 0.42, 0), (-0.7, 0.42, 0), (0.78, 0.42, 0), (-0.78, 0.42, 0)], dtype=np.float32)
 
+TOY_PELVIS = (0.05, 0.9, -0.02)
+
+
+def toy_body(n: int = 120, seed: int = 0) -> BodyModel:
+    """``n`` random vertices joined as a triangle strip, 24 random joints with the pelvis at
+    :data:`TOY_PELVIS` (well away from the origin) and random sparse weights: for posing and
+    file tests that need no real shape."""
+    rng = np.random.default_rng(seed)
+    joints = rng.normal(size=(24, 3)).astype(np.float32) * 0.3
+    joints[0] = TOY_PELVIS
+    verts = (rng.normal(size=(n, 3)) * 0.5 + np.asarray(TOY_PELVIS)).astype(np.float32)
+    w = rng.random((n, 24)).astype(np.float32) ** 4
+    w /= w.sum(1, keepdims=True)
+    faces = np.stack([np.arange(n - 2), np.arange(1, n - 1), np.arange(2, n)], 1)
+    return BodyModel(verts, faces, w, joints, np.array(SMPL_PARENTS), name="toy")
+
+
+def sphere_body(weights: np.ndarray | None = None, subdivisions: int = 2, seed: int = 0
+                ) -> BodyModel:
+    """An icosphere of radius 0.4 around y = 0.9 with smooth random weights (or ``weights``,
+    broadcast to every vertex) and random joints near its centre."""
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=0.4)
+    v = np.asarray(m.vertices) + np.array([0.0, 0.9, 0.0])
+    rng = np.random.default_rng(seed)
+    if weights is None:
+        centres = rng.normal(size=(24, 3))
+        logits = 3.0 * (v - [0, 0.9, 0]) @ centres.T / 0.4
+        w = np.exp(logits - logits.max(1, keepdims=True))
+        weights = w / w.sum(1, keepdims=True)
+    joints = np.array([0.0, 0.9, 0.0]) + rng.normal(size=(24, 3)) * 0.2
+    return BodyModel(v, np.asarray(m.faces), np.broadcast_to(weights, (len(v), 24)), joints,
+                     np.array(SMPL_PARENTS), name="sphere")
+
 
 def procedural_body(subdivisions: int = 3) -> BodyModel:
     """A crude 24-joint humanoid (tubes along the SMPL bones, a head sphere) with distance-
     based skinning weights, for tests and benchmarks when no real body is at hand."""
     import trimesh
-
-    from fite_core.body.model import SMPL_PARENTS
 
     parents = np.array(SMPL_PARENTS)
     parts = []
@@ -47,7 +97,6 @@ def procedural_body(subdivisions: int = 3) -> BodyModel:
     w /= w.sum(1, keepdims=True)
     return BodyModel(v, np.asarray(mesh.faces), w.astype(np.float32), _TOY_JOINTS.copy(),
                      parents, name="procedural")
-
 
 
 def stand_in_body(cell: float = 0.02) -> BodyModel:
@@ -125,27 +174,358 @@ def stand_in_body(cell: float = 0.02) -> BodyModel:
                      name="stand_in")
 
 
+# ------------------------------------------------------------------ poses and motions
 
-def write_posed_subject(root: Path, body: BodyModel, n_train: int = 3, n_test: int = 1,
-                        points: int = 2000, pose_scale: float = 0.15, offset: float = 0.0,
-                        seed: int = 0, body_file: str = "open") -> Path:
-    """A subject folder whose scans are the posed body itself (pushed out by ``offset``
-    metres along the normals): ``n_train`` + ``n_test`` frames of random poses."""
+
+def random_pose(seed: int, scale: float = 0.25) -> np.ndarray:
+    """An SMPL pose ``[72]`` (float32) with no root rotation, joint angles ~ N(0, scale)."""
+    p = np.zeros(72, np.float32)
+    p[3:] = np.random.default_rng(seed).normal(0, scale, 69)
+    return p
+
+
+def random_sequence(t: int = 12, seed: int = 0, up: str = "z", fps: float = 60.0):
+    """A random AMASS-like :class:`PoseSequence` of ``t`` frames (no hand joints)."""
+    from fite_core.motion.sequence import PoseSequence
+
+    rng = np.random.default_rng(seed)
+    poses = rng.normal(size=(t, 72)) * 0.3
+    poses[:, 66:] = 0.0  # SMPL-H/X carry no SMPL hand joints
+    transl = rng.normal(size=(t, 3))
+    return PoseSequence(poses, transl, fps, up, "test", rng.normal(size=10), "female", "amass")
+
+
+def rotation_angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The angle (radians) of the rotation from axis-angle ``a`` to ``b``, per row."""
+    from fite_core.geometry.rotations import axis_angle_to_quat
+
+    qa, qb = axis_angle_to_quat(a), axis_angle_to_quat(b)
+    return 2 * np.arccos(np.clip(np.abs((qa * qb).sum(-1)), 0, 1))
+
+
+# ------------------------------------------------------------------ files
+
+
+def write_body_npz(path: Path, body: BodyModel, **overrides: Any) -> Path:
+    """``body`` as the plain arrays of a body ``.npz``; ``overrides`` replace arrays (``None``
+    drops the key), for the bad-file tests."""
+    arrays = {"v_template": body.vertices, "f": body.faces, "weights": body.weights,
+              "joints": body.joints, "parents": body.parents, **overrides}
+    np.savez(path, **{k: v for k, v in arrays.items() if v is not None})
+    return path
+
+
+def write_amass_npz(path: Path, frames: int = 8, **overrides: Any) -> Path:
+    """A still AMASS (SMPL-H) motion file; ``overrides`` replace arrays (``None`` drops the
+    key), for the bad-file tests."""
+    arrays = {"poses": np.zeros((frames, 156), np.float32),
+              "trans": np.zeros((frames, 3), np.float32),
+              "mocap_framerate": np.array(60.0), "gender": np.array("male"), **overrides}
+    np.savez(path, **{k: v for k, v in arrays.items() if v is not None})
+    return path
+
+
+# ------------------------------------------------------------------ meshes and scans
+
+
+def sphere_mesh(radius: float = 0.5, subdiv: int = 3, center=(0.0, 0.0, 0.0)
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """An outward icosphere ``(vertices, faces)``."""
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=subdiv, radius=radius)
+    return np.asarray(s.vertices) + np.asarray(center), np.asarray(s.faces)
+
+
+def tube_mesh(radius: float, z0: float, z1: float, sections: int = 48, rings: int = 12,
+              capped: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """A cylinder about the z axis, outward-oriented; open ends unless ``capped``."""
+    ang = np.linspace(0, 2 * math.pi, sections, endpoint=False)
+    zs = np.linspace(z0, z1, rings + 1)
+    v = np.array([[radius * math.cos(a), radius * math.sin(a), z] for z in zs for a in ang])
+    faces = []
+    for r in range(rings):
+        for s in range(sections):
+            a, b = r * sections + s, r * sections + (s + 1) % sections
+            c, d = a + sections, b + sections
+            faces += [[a, b, d], [a, d, c]]
+    if capped:
+        lo, hi = len(v), len(v) + 1
+        v = np.vstack([v, [[0, 0, z0], [0, 0, z1]]])
+        top = rings * sections
+        for s in range(sections):
+            faces.append([lo, (s + 1) % sections, s])
+            faces.append([hi, top + s, top + (s + 1) % sections])
+    return v, np.array(faces)
+
+
+def merge_meshes(*meshes: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    vs, fs, off = [], [], 0
+    for v, f in meshes:
+        vs.append(v)
+        fs.append(f + off)
+        off += len(v)
+    return np.vstack(vs), np.vstack(fs)
+
+
+def plane_grid(n: int = 6, h: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """An ``n x n`` vertex grid in the z = 0 plane (spacing ``h``), two triangles per cell."""
+    xs, ys = np.meshgrid(np.arange(n) * h, np.arange(n) * h, indexing="ij")
+    v = np.stack([xs.ravel(), ys.ravel(), np.zeros(n * n)], 1)
+    faces = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a, b, c, d = i * n + j, (i + 1) * n + j, (i + 1) * n + j + 1, i * n + j + 1
+            faces += [(a, b, c), (a, c, d)]
+    return v, np.array(faces)
+
+
+def sphere_frame(name: str = "f000", n: int = 300, seed: int = 0, radius: float = 0.5
+                 ) -> ScanFrame:
+    """A frame whose scan is a sphere (outer-surface samples) and whose pose is random."""
+    from fite_core.data.occupancy import outer_surface_samples
+
+    v, f = sphere_mesh(radius)
+    pts, nrm = outer_surface_samples(v, f, n, seed=seed)
+    rng = np.random.default_rng(seed)
+    return ScanFrame(name, rng.normal(0, 0.2, 72), rng.normal(0, 0.1, 3), v, f, pts, nrm)
+
+
+def posed_frames(body: BodyModel, poses: np.ndarray, transl: np.ndarray | None = None,
+                 names: Sequence[str] | None = None, *, points: int = 500,
+                 offset: float = 0.0, noise: float = 0.0, seed: int = 0) -> list[ScanFrame]:
+    """Frames whose scans are ``body`` posed by ``poses [T,72]`` (and ``transl [T,3]``):
+    ``points`` area-uniform surface samples with face normals, pushed out by ``offset``
+    metres along the normals, after Gaussian vertex ``noise`` (metres). Named ``names``
+    (default ``0000``, ``0001``, ...)."""
     from fite_core.body.lbs import pose_body
-    from fite_core.data.subject import ScanFrame, SubjectInfo, write_frame, write_subject_info
     from fite_core.geometry.mesh import face_normals, sample_mesh_surface
 
-    write_subject_info(root, SubjectInfo(name=root.name, body=body_file))
+    poses = np.asarray(poses, np.float32).reshape(-1, 72)
+    transl = (np.zeros((len(poses), 3), np.float32) if transl is None
+              else np.asarray(transl, np.float32).reshape(-1, 3))
+    names = [f"{i:04d}" for i in range(len(poses))] if names is None else list(names)
     rng = np.random.default_rng(seed)
-    for split, n in (("train", n_train), ("test", n_test)):
-        for i in range(n):
-            pose = np.zeros(72, np.float32)
-            pose[3:] = rng.normal(0, pose_scale, 69)
-            transl = rng.normal(0, 0.05, 3).astype(np.float32)
-            v = pose_body(body, pose[None], transl[None]).vertices[0].numpy()
-            pts, fidx, _ = sample_mesh_surface(v, body.faces, points, seed=seed * 1000 + i)
-            nrm = face_normals(v, body.faces)[fidx]
-            write_frame(root / split / f"{i:04d}.npz",
-                        ScanFrame(f"{i:04d}", pose, transl, v, body.faces, pts + offset * nrm,
-                                  nrm))
+    verts = pose_body(body, poses, transl).vertices.numpy()
+    frames = []
+    for i, (name, pose, t, v) in enumerate(zip(names, poses, transl, verts, strict=True)):
+        if noise:
+            v = v + rng.normal(0, noise, v.shape).astype(np.float32)
+        pts, fidx, _ = sample_mesh_surface(v, body.faces, points, seed=seed * 1000 + i)
+        nrm = face_normals(v, body.faces)[fidx]
+        frames.append(ScanFrame(name, pose, t, v, body.faces, pts + offset * nrm, nrm))
+    return frames
+
+
+def write_subject(root: Path, frames: Mapping[str, Sequence[ScanFrame]], *,
+                  body: BodyModel | None = None, splits: Mapping[str, list] | None = None,
+                  **info: Any) -> Path:
+    """A subject folder: ``subject.toml`` from ``info`` (``SubjectInfo`` fields; the name
+    defaults to the folder's), each split's frames as ``<split>/<frame name>.npz``, ``body``
+    (if given) saved as ``body.npz`` and named by ``subject.toml``, and ``splits`` (kind ->
+    frame names) as ``splits.toml``."""
+    from fite_core.data.subject import SubjectInfo, write_frame, write_subject_info
+    from fite_core.fileio import toml_text, write_text_atomic
+
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    if body is not None:
+        body.save_npz(root / "body.npz")
+        info.setdefault("body", "body.npz")
+    write_subject_info(root, SubjectInfo(**{"name": root.name, **info}))
+    for split, split_frames in frames.items():
+        (root / split).mkdir(exist_ok=True)
+        for frame in split_frames:
+            write_frame(root / split / f"{frame.name}.npz", frame)
+    if splits is not None:
+        write_text_atomic(root / "splits.toml", toml_text(dict(splits)))
     return root
+
+
+def write_posed_subject(root: Path, body: BodyModel, n_train: int = 3, n_test: int = 1, *,
+                        points: int = 2000, pose_scale: float = 0.15, offset: float = 0.0,
+                        seed: int = 0, save_body: bool = False, **info: Any) -> Path:
+    """A subject whose scans are ``body`` in random poses (no root rotation, a few cm of
+    translation): ``n_train`` + ``n_test`` frames of :func:`posed_frames`. With ``save_body``
+    the body is stored in the subject (else ``subject.toml`` names the open body)."""
+    rng = np.random.default_rng(seed)
+    frames = {}
+    for split, n in (("train", n_train), ("test", n_test)):
+        poses = np.zeros((n, 72), np.float32)
+        poses[:, 3:] = rng.normal(0, pose_scale, (n, 69))
+        transl = rng.normal(0, 0.05, (n, 3))
+        frames[split] = posed_frames(body, poses, transl, points=points, offset=offset,
+                                     seed=seed)
+    return write_subject(root, frames, body=body if save_body else None, **info)
+
+
+def write_ball_subject(root: Path, frames: int = 2, n: int = 300) -> Path:
+    """A subject 'ball' whose scans are spheres (:func:`sphere_frame`), ``frames`` per split."""
+    return write_subject(root, {split: [sphere_frame(f"{i:04d}", n, seed=i)
+                                        for i in range(frames)] for split in ("train", "test")},
+                         name="ball", outfit="none", betas=(0.5, -1.0))
+
+
+def write_two_kind_subject(root: Path) -> Path:
+    """The procedural body (stored in the subject) with a little vertex noise as the scans:
+    two training frames and two test frames, ``walk_0100`` (interpolation) and ``twist_0000``
+    (extrapolation: the notes hold the twist out)."""
+    body = procedural_body(subdivisions=1)
+    rng = np.random.default_rng(0)
+    poses = np.zeros((4, 72), np.float32)
+    poses[:, 3:] = rng.normal(0, 1, (4, 69)) * np.array([[0.1], [0.1], [0.1], [0.3]])
+    frames = posed_frames(body, poses, rng.normal(0, 0.05, (4, 3)),
+                          ["walk_0000", "walk_0001", "walk_0100", "twist_0000"], points=400,
+                          noise=0.002)
+    return write_subject(root, {"train": frames[:2], "test": frames[2:]}, body=body,
+                         name="toy", outfit="toy", notes="held out twist")
+
+
+def write_broken_frames(root: Path) -> dict[str, str]:
+    """Broken frames in ``root/train`` next to a ball subject's (300 points): file name ->
+    a part of the message that must name what is wrong."""
+    from fite_core.fileio import save_npz_atomic
+
+    good = sphere_frame("x", 300)
+    arrays = {k: getattr(good, k) for k in
+              ("pose", "transl", "scan_v", "scan_f", "scan_pc", "scan_n")}
+    train = root / "train"
+    cases = {}
+    save_npz_atomic(train / "missing_key.npz", **{k: a for k, a in arrays.items()
+                                                  if k != "scan_n"})
+    cases["missing_key.npz"] = "scan_n"
+    nan = dict(arrays, scan_pc=arrays["scan_pc"].copy())
+    nan["scan_pc"][7, 1] = np.nan
+    save_npz_atomic(train / "nan.npz", **nan)
+    cases["nan.npz"] = "non-finite"
+    save_npz_atomic(train / "short_pose.npz", **dict(arrays, pose=arrays["pose"][:69]))
+    cases["short_pose.npz"] = "pose"
+    (train / "text.npz").write_text("this is not an archive\n")
+    cases["text.npz"] = "not a readable .npz"
+    fewer = dict(arrays, scan_pc=arrays["scan_pc"][:250], scan_n=arrays["scan_n"][:250])
+    save_npz_atomic(train / "zz_fewer_points.npz", **fewer)
+    cases["zz_fewer_points.npz"] = "point count"
+    return cases
+
+
+# ------------------------------------------------------------------ a learned skinning problem
+
+CHAIN_JOINTS = np.array([[0.0, 0.0, 0.0]] + [[0.1 * np.sin(k), 0.05 * k - 0.6,
+                                              0.02 * np.cos(k)] for k in range(1, 24)],
+                        dtype=np.float64)
+
+
+def learned_toy_field(seed: int = 0):
+    """A small float64 FITE-LS field whose weights vary in space."""
+    from fite_core.skinning.learned import LearnedSkinningConfig, LearnedSkinningField
+
+    cfg = LearnedSkinningConfig(width=12, depth=2, softmax_scale=3.0, seed=seed)
+    field = LearnedSkinningField(cfg, center=(0.0, -0.3, 0.0), scale=0.6).double()
+    with torch.no_grad():  # sharper than the near-uniform init, so weights vary in space
+        field.layers[-1].weight.mul_(10.0)
+    return field
+
+
+def chain_transforms(seed: int = 0) -> torch.Tensor:
+    """Joint transforms ``[24, 4, 4]`` of a random pose of :data:`CHAIN_JOINTS`."""
+    from fite_core.body.lbs import joint_transforms
+
+    pose = torch.as_tensor(np.random.default_rng(seed).normal(0, 0.25, 72))
+    t, _ = joint_transforms(pose[None], torch.as_tensor(CHAIN_JOINTS), np.array(SMPL_PARENTS))
+    return t[0]
+
+
+def learned_toy_problem(n: int = 6):
+    """``(field, transforms, canonical points [n,3], their deformed points)``."""
+    from fite_core.skinning.deformer import forward_skin
+
+    field, tfs = learned_toy_field(), chain_transforms()
+    xc_true = torch.as_tensor(np.random.default_rng(3).uniform(-0.4, 0.4, (n, 3)))
+    with torch.no_grad():
+        xd = forward_skin(field, xc_true, tfs)
+    return field, tfs, xc_true, xd
+
+
+# ------------------------------------------------------------------ runs
+
+
+@dataclasses.dataclass(frozen=True)
+class TinyAvatar:
+    """A trained tiny-profile stage-two run (see the ``tiny_avatar`` fixture)."""
+
+    root: Path       # holds the template, the subject and the run; no checkpoint of its own
+    body: BodyModel
+    template: Path
+    subject: Path
+    config: Any
+    run: Path
+
+
+def untrained_avatar_run(root: Path) -> Path:
+    """``root/run``: an untrained tiny-profile stage-two run on the open body's template,
+    built through :class:`fite_core.avatar.train.Trainer`."""
+    from fite_core.avatar.config import profile_config
+    from fite_core.avatar.train import Trainer
+    from fite_core.body.files import load_body
+    from fite_core.fileio import save_config
+    from fite_core.runs import RunFolder
+    from fite_core.template.package import template_from_body
+
+    run = root / "run"
+    (run / "templates").mkdir(parents=True)
+    tpl = template_from_body(load_body("open"), 400, seed=0)
+    tpl.save(run / "templates" / "s.npz")
+    cfg = profile_config("tiny")
+    save_config(cfg, run / "config.toml")
+    trainer = Trainer(cfg, run, [{"name": "s", "template": "templates/s.npz"}], [tpl],
+                      torch.device("cpu"))
+    RunFolder(run).save_checkpoint(trainer.state_dict())
+    return run
+
+
+# ------------------------------------------------------------------ the CLI
+
+
+def cli_json(capsys, argv: list[str]) -> dict:
+    """Run ``fite argv`` in-process: it must exit 0 and print exactly one JSON line."""
+    from fite_core.cli import main
+
+    assert main(argv) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1, out
+    return json.loads(out[0])
+
+
+def cli_error(capsys, argv: list[str]) -> str:
+    """Run ``fite argv`` in-process: it must exit 2 with one ``fite: error:`` line on stderr
+    and nothing on stdout; returns that line."""
+    from fite_core.cli import main
+
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("fite: error: "), captured.err
+    assert captured.out == ""
+    return lines[0]
+
+
+# ------------------------------------------------------------------ Blender
+
+
+def evaluated_vertices(obj) -> np.ndarray:
+    """The deformed vertices ``[V, 3]`` of a Blender object from the depsgraph, in the body
+    frame (Blender world, Z-up, turned Y-up), float64."""
+    import bpy
+
+    from fite_core.geometry.axes import z_up_to_y_up
+
+    evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    mesh = evaluated.to_mesh()
+    try:
+        co = np.zeros(len(mesh.vertices) * 3, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+    finally:
+        evaluated.to_mesh_clear()
+    world = np.array(evaluated.matrix_world, dtype=np.float64)
+    pts = co.reshape(-1, 3).astype(np.float64) @ world[:3, :3].T + world[:3, 3]
+    return z_up_to_y_up(pts)

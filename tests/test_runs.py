@@ -11,6 +11,7 @@ import pytest
 
 from fite_core.errors import FiteError
 from fite_core.runs import RunFolder, config_differences, json_line, run_loop
+from tests.helpers import write_posed_subject
 
 
 def _strict(text: str) -> list[dict]:
@@ -114,13 +115,10 @@ def test_a_second_process_cannot_train_in_a_locked_folder(tmp_path):
         assert time.time() - t0 < 5
 
 
-def test_two_trainings_on_one_out_folder_one_refused(tmp_path):
+def test_two_trainings_on_one_out_folder_one_refused(tmp_path, open_body):
     """What ``torchrun --nproc_per_node 2`` on a single-process command does: two processes on
     one --out. One trains; the other stops at once with the lock error, exit status 2."""
-    from fite_core.body.files import load_body
-    from tests.helpers import write_posed_subject
-
-    subject = write_posed_subject(tmp_path / "subj", load_body("open"), 2, 0, points=500)
+    subject = write_posed_subject(tmp_path / "subj", open_body, 2, 0, points=500)
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "fite_core.cli", "template", "train", "--subject", str(subject),
            "--profile", "tiny", "--field", "nearest", "--steps", "200", "--out", str(out),

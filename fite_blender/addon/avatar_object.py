@@ -43,7 +43,12 @@ POINTS_PROP = "fite_points"
 NORMAL_ATTR = "fite_normal"
 NODE_GROUP = "FITE Mesh to Points"
 MATERIAL = "FITE Points"
+SURFACE_MATERIAL = "FITE Surface"
+POINTS_MODIFIER = "FITE Points"
 DEFAULT_RADIUS = 0.004
+SPLAT_COVERAGE = 0.6
+"""Splat radius over the median spacing of the points: neighbouring spheres overlap, so a
+dense avatar reads as a closed surface instead of a sprinkle of dots."""
 
 
 # ------------------------------------------------------------------ loading
@@ -194,9 +199,54 @@ def new_faces_mesh(name: str, vertices: np.ndarray, faces: np.ndarray) -> Any:
 
 
 def add_points_modifier(obj: Any, radius: float = DEFAULT_RADIUS) -> Any:
-    mod = obj.modifiers.new("FITE Points", "NODES")
-    mod.node_group = points_node_group(radius)
+    """The Geometry Nodes modifier that shows ``obj``'s vertices as spheres of ``radius``."""
+    mod = obj.modifiers.new(POINTS_MODIFIER, "NODES")
+    group = points_node_group()
+    mod.node_group = group
+    mod[group.interface.items_tree["Radius"].identifier] = float(radius)
     return mod
+
+
+def points_radius(obj: Any) -> float:
+    """The sphere radius of ``obj``'s points modifier (:data:`DEFAULT_RADIUS` without one)."""
+    mod = obj.modifiers.get(POINTS_MODIFIER)
+    if mod is None or mod.node_group is None:
+        return DEFAULT_RADIUS
+    ident = mod.node_group.interface.items_tree["Radius"].identifier
+    return float(mod.get(ident, DEFAULT_RADIUS))
+
+
+def splat_radius(points: np.ndarray) -> float:
+    """A sphere radius for ``points [N, 3]`` that closes the surface they sample
+    (:data:`SPLAT_COVERAGE` x their median spacing; :data:`DEFAULT_RADIUS` for one point)."""
+    from fite_core.geometry.sampling import point_spacing
+
+    spacing = point_spacing(points)
+    return SPLAT_COVERAGE * spacing if spacing > 0 else DEFAULT_RADIUS
+
+
+def surface_material() -> Any:
+    """A plain cloth-like material for the mesh mode (the template-topology surface)."""
+    mat = bpy.data.materials.get(SURFACE_MATERIAL)
+    if mat is not None:
+        return mat
+    mat = bpy.data.materials.new(SURFACE_MATERIAL)
+    if mat.node_tree is None:  # Blender < 5: node trees are opt-in
+        mat.use_nodes = True
+    bsdf = next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    bsdf.inputs["Base Color"].default_value = (0.55, 0.6, 0.72, 1.0)
+    bsdf.inputs["Roughness"].default_value = 0.65
+    mat.diffuse_color = (0.55, 0.6, 0.72, 1.0)
+    return mat
+
+
+def hide_body_meshes(armature: Any) -> None:
+    """Keep the minimal body under a clothed avatar out of renders (it would show through the
+    clothing and hide the points) and draw it as a wireframe in the viewport."""
+    for child in armature.children:
+        if child.type == "MESH" and UID_PROP not in child and not child.get("fite_baked"):
+            child.hide_render = True
+            child.display_type = "WIRE"
 
 
 def current_pose(armature: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -217,13 +267,16 @@ def create_avatar_object(
     mode: str = "POINTS",
     points: int | None = None,
     name: str = "FITE Avatar",
-    radius: float = DEFAULT_RADIUS,
+    radius: float | None = None,
 ) -> Any:
     """Create the live avatar object for ``avatar`` driven by ``armature``.
 
-    ``mode`` is ``"POINTS"`` or ``"MESH"``; ``points`` limits the point count (None = all).
-    The object is linked to the active collection, parented to the armature with an
-    identity local transform, and shows the armature's current pose.
+    ``mode`` is ``"POINTS"`` (spheres of ``radius``; default :func:`splat_radius` of the
+    points) or ``"MESH"`` (the template-topology mesh with :func:`surface_material`);
+    ``points`` limits the point count (None = all). The object is linked to the active
+    collection, parented to the armature with an identity local transform, and shows the
+    armature's current pose; the armature's body mesh leaves the renders
+    (:func:`hide_body_meshes`).
     """
     from fite_core.avatar.live import MODES, LiveAvatar
 
@@ -248,7 +301,10 @@ def create_avatar_object(
     obj[ARMATURE_PROP] = armature.name
     obj[POINTS_PROP] = int(points or 0)
     if mode == "POINTS":
-        add_points_modifier(obj, radius)
+        add_points_modifier(obj, splat_radius(pts) if radius is None else radius)
+    else:
+        mesh.materials.append(surface_material())
+    hide_body_meshes(armature)
     live.store(context.scene.frame_current, pose, transl, pts, nrm)
     runtime().live[uid] = live
     return obj

@@ -1,13 +1,17 @@
 """Bake a live avatar object to files that play back without fite_core.
 
 For every frame of a range: set the frame (the live handler poses the avatar), read the
-object's vertices (object space = body space) and normals. At the end: one PC2 point cache
-(:func:`fite_core.geometry.pointcache.write_pc2`) driving a Mesh Cache modifier on a copy
-of the object, which has no handler; optionally one PLY per frame (points + normals) and an
+object's vertices (object space = body space) and normals, and append them to a PC2 point
+cache written frame by frame (:class:`fite_core.geometry.pointcache.PC2Writer`: memory stays
+flat however long the range). At the end a copy of the object, with no handler, plays the
+cache through a Mesh Cache modifier; optionally one PLY per frame (points + normals) and an
 Alembic file of the baked copy.
 
+Every bake gets its own name, taken by no object and no file in the folder (a second bake
+of the same avatar is "FITE Avatar Baked.001" with its own ``FITE_Avatar_Baked_001.pc2``).
 A :class:`BakeJob` bakes one frame per :meth:`BakeJob.step`, so the modal operator keeps
-Blender responsive and Esc can cancel between frames; background mode loops directly.
+Blender responsive and Esc can cancel between frames: a cancelled bake keeps a valid cache
+of the frames it finished. Background mode loops directly.
 """
 
 from __future__ import annotations
@@ -22,27 +26,13 @@ import numpy as np
 from .avatar_object import (
     MODE_PROP,
     NORMAL_ATTR,
+    POINTS_MODIFIER,
     RUN_PROP,
     UID_PROP,
     add_points_modifier,
     is_avatar_object,
+    points_radius,
 )
-
-
-def write_pc2(path: str | Path, frames: np.ndarray, start: float = 0.0,
-              sample_rate: float = 1.0) -> str:
-    """Write a PC2 point cache ``[T, N, 3]``; returns which writer was used."""
-    from fite_core.geometry.pointcache import write_pc2 as core_write
-
-    core_write(path, frames, start=start, sample_rate=sample_rate)
-    return "fite_core.geometry.pointcache"
-
-
-def write_ply_points(path: str | Path, points: np.ndarray, normals: np.ndarray | None) -> None:
-    """A binary PLY of points ``[N,3]`` (+ normals)."""
-    from fite_core.geometry.ply import write_ply
-
-    write_ply(path, points, normals=normals)
 
 
 @dataclasses.dataclass
@@ -59,13 +49,38 @@ class BakeSettings:
 
 @dataclasses.dataclass
 class BakeResult:
+    """What a bake wrote: the baked object's name, the cache, frames and points, the PLY
+    folder and Alembic file ("" when not asked for); ``cancelled`` when Esc stopped it early
+    (the files then hold the frames finished)."""
+
     baked_object: str
     pc2: str
     frames: int
     points: int
-    writer: str
     ply_dir: str = ""
     alembic: str = ""
+    cancelled: bool = False
+
+
+def absolute_folder(directory: str, what: str = "bake folder") -> Path:
+    """``directory`` as an absolute path. A ``//`` path is relative to the saved .blend file,
+    so on a file that was never saved it is refused instead of landing in whatever folder
+    Blender was started from."""
+    if directory.startswith("//") and not bpy.data.filepath:
+        raise ValueError(f"the {what} {directory!r} is relative to the .blend file: save the "
+                         "file first, or choose an absolute folder")
+    return Path(bpy.path.abspath(directory)).resolve()
+
+
+def unique_bake_name(name: str, directory: Path) -> str:
+    """``name``, or ``name.001``, ``name.002``, ...: the first that no object has and whose
+    cache file does not exist in ``directory``."""
+    candidate, k = name, 0
+    while (bpy.data.objects.get(candidate) is not None
+           or (directory / f"{bpy.path.clean_name(candidate)}.pc2").exists()):
+        k += 1
+        candidate = f"{name}.{k:03d}"
+    return candidate
 
 
 def _read_geometry(obj: Any) -> tuple[np.ndarray, np.ndarray | None]:
@@ -96,73 +111,97 @@ class BakeJob:
         self.settings = settings
         self.frames = list(range(settings.frame_start, settings.frame_end + 1))
         self.done = 0
-        self.positions: list[np.ndarray] = []
-        self.normals: list[np.ndarray | None] = []
         self.frame_before = self.scene.frame_current
-        self.directory = Path(bpy.path.abspath(settings.directory))
+        self.directory = absolute_folder(settings.directory)
         self.directory.mkdir(parents=True, exist_ok=True)
-        stem = bpy.path.clean_name(settings.name)
+        self.name = unique_bake_name(settings.name, self.directory)
+        stem = bpy.path.clean_name(self.name)
         self.pc2_path = self.directory / f"{stem}.pc2"
         self.ply_dir = self.directory / f"{stem}_ply"
+        self.abc_path = self.directory / f"{stem}.abc"
+        self._writer: Any = None
+        self._first: tuple[np.ndarray, np.ndarray | None] | None = None
 
     @property
     def total(self) -> int:
         return len(self.frames)
 
     def step(self) -> bool:
+        """Bake the next frame; True once every frame is done."""
         if self.done >= self.total:
             return True
+        from fite_core.geometry.pointcache import PC2Writer
+
         frame = self.frames[self.done]
         self.scene.frame_set(frame)
         pts, nrm = _read_geometry(self.obj)
-        self.positions.append(pts)
-        self.normals.append(nrm)
+        if self._writer is None:
+            self._writer = PC2Writer(self.pc2_path, len(pts), start=float(frame))
+            self._first = (pts.copy(), None if nrm is None else nrm.copy())
+        self._writer.append(pts)
         if self.settings.ply:
-            write_ply_points(self.ply_dir / f"{frame:06d}.ply", pts, nrm)
+            from fite_core.geometry.ply import write_ply
+
+            write_ply(self.ply_dir / f"{frame:06d}.ply", pts, normals=nrm)
         self.done += 1
         return self.done >= self.total
 
-    def cancel(self) -> None:
-        self.scene.frame_set(self.frame_before)
+    def cancel(self) -> BakeResult | None:
+        """Stop here: the frames finished so far become the cache and the baked copy (None,
+        and no file, when no frame was finished)."""
+        if self.done == 0:
+            if self._writer is not None:
+                self._writer.abort()
+            self.scene.frame_set(self.frame_before)
+            return None
+        return self._finalize(cancelled=True)
 
     def finish(self) -> BakeResult:
-        """Write the PC2, make the baked copy with its Mesh Cache modifier, export Alembic."""
-        frames = np.stack(self.positions)
-        writer = write_pc2(self.pc2_path, frames, start=float(self.settings.frame_start),
-                           sample_rate=1.0)
+        """Close the PC2, make the baked copy with its Mesh Cache modifier, export Alembic."""
+        while not self.step():
+            pass
+        return self._finalize(cancelled=False)
+
+    def run(self) -> BakeResult:
+        return self.finish()
+
+    def _finalize(self, cancelled: bool) -> BakeResult:
+        assert self._writer is not None and self._first is not None
+        self._writer.close()
+        end = self.frames[self.done - 1]
         baked = self._baked_copy()
         abc = ""
         if self.settings.alembic:
-            abc = str(self.directory / f"{bpy.path.clean_name(self.settings.name)}.abc")
-            export_alembic(baked, abc, self.settings.frame_start, self.settings.frame_end)
+            export_alembic(baked, str(self.abc_path), self.settings.frame_start, end)
+            abc = str(self.abc_path)
         self.scene.frame_set(self.frame_before)
-        return BakeResult(baked.name, str(self.pc2_path), len(frames), frames.shape[1], writer,
-                          str(self.ply_dir) if self.settings.ply else "", abc)
-
-    def run(self) -> BakeResult:
-        while not self.step():
-            pass
-        return self.finish()
+        return BakeResult(baked.name, str(self.pc2_path), self.done, len(self._first[0]),
+                          str(self.ply_dir) if self.settings.ply else "", abc, cancelled)
 
     def _baked_copy(self) -> Any:
+        assert self._first is not None
         src = self.obj
         mesh = src.data.copy()
-        mesh.name = self.settings.name
-        first_nrm = self.normals[0]
-        mesh.vertices.foreach_set("co", self.positions[0].reshape(-1))
+        mesh.name = self.name
+        first_pts, first_nrm = self._first
+        mesh.vertices.foreach_set("co", first_pts.reshape(-1))
         if first_nrm is not None and mesh.attributes.get(NORMAL_ATTR) is not None:
             mesh.attributes[NORMAL_ATTR].data.foreach_set("vector", first_nrm.reshape(-1))
         mesh.update()
-        obj = bpy.data.objects.new(self.settings.name, mesh)
+        obj = bpy.data.objects.new(self.name, mesh)
         self.collection.objects.link(obj)
         obj.parent = src.parent
         obj.matrix_parent_inverse = src.matrix_parent_inverse.copy()
         obj.matrix_basis = src.matrix_basis.copy()
+        for slot in src.material_slots:  # the live object's look
+            if slot.material is not None:
+                obj.data.materials.append(slot.material)
         obj["fite_baked"] = True
         obj["fite_baked_from"] = str(src.get(RUN_PROP, ""))
         mod = obj.modifiers.new("FITE Cache", "MESH_CACHE")
         mod.cache_format = "PC2"
-        mod.filepath = str(self.pc2_path)
+        mod.filepath = bpy.path.relpath(str(self.pc2_path)) if bpy.data.filepath \
+            else str(self.pc2_path)
         mod.time_mode = "FRAME"
         mod.play_mode = "SCENE"
         mod.frame_start = float(self.settings.frame_start)
@@ -172,24 +211,34 @@ class BakeJob:
         mod.forward_axis = "POS_Y"
         mod.up_axis = "POS_Z"
         if str(src.get(MODE_PROP, "POINTS")) == "POINTS":
-            add_points_modifier(obj)
+            add_points_modifier(obj, points_radius(src))
         assert UID_PROP not in obj  # no live handler touches the baked copy
         return obj
 
 
 def export_alembic(obj: Any, path: str, frame_start: int, frame_end: int) -> None:
-    """Export ``obj`` alone (its evaluated, cached geometry) to an Alembic file."""
+    """Export ``obj`` alone to an Alembic file: its cached vertices, frame by frame.
+
+    The points modifier turns a points avatar into a point cloud, which Blender's Alembic
+    exporter does not write (it warned "Bounding box is null!" and wrote no vertex); it is
+    switched off for the export, so the file holds the vertices themselves."""
     view_layer = bpy.context.view_layer
     selected = [o for o in view_layer.objects if o.select_get()]
     active = view_layer.objects.active
+    points = [m for m in obj.modifiers if m.name == POINTS_MODIFIER]
+    shown = [(m.show_viewport, m.show_render) for m in points]
     for o in selected:
         o.select_set(False)
     obj.select_set(True)
     view_layer.objects.active = obj
+    for m in points:
+        m.show_viewport = m.show_render = False
     try:
         bpy.ops.wm.alembic_export(filepath=path, start=frame_start, end=frame_end,
                                   selected=True, export_hair=False, export_particles=False)
     finally:
+        for m, (viewport, render) in zip(points, shown, strict=True):
+            m.show_viewport, m.show_render = viewport, render
         obj.select_set(False)
         for o in selected:
             o.select_set(True)

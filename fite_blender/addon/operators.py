@@ -39,6 +39,9 @@ PROFILE_ITEMS = [("tiny", "Tiny", "seconds; smoke tests"),
                  ("paper", "Paper", "the published settings (GPU)")]
 MODE_ITEMS = [("POINTS", "Points", "the avatar's point cloud, rendered as small spheres"),
               ("MESH", "Mesh", "the template-topology mesh")]
+# paths that may be relative to the .blend ("//..."): Blender 4.5+ warns about a "//" default
+# unless the property says it supports them
+PATH_OPTIONS = {"PATH_SUPPORTS_BLEND_RELATIVE"} if bpy.app.version >= (4, 5, 0) else set()
 
 
 # ---------------------------------------------------------------- settings
@@ -49,27 +52,29 @@ class FiteSceneSettings(bpy.types.PropertyGroup):
 
     body: StringProperty(name="Body", default="open",
                          description="'open' (the shipped body) or an SMPL .pkl/.npz file")
-    run_dir: StringProperty(name="Avatar Run", subtype="DIR_PATH",
+    run_dir: StringProperty(name="Avatar Run", subtype="DIR_PATH", options=PATH_OPTIONS,
                             description="a stage-two run folder (config.toml, checkpoint.pt)")
     armature: PointerProperty(name="Armature", type=bpy.types.Object,
                               poll=lambda self, obj: obj.type == "ARMATURE")
     mode: EnumProperty(name="Show As", items=MODE_ITEMS, default="POINTS")
     points: IntProperty(name="Points", default=0, min=0,
                         description="preview point budget (0 = all points)")
-    bake_dir: StringProperty(name="Bake Folder", subtype="DIR_PATH", default="//fite_bake/")
+    bake_dir: StringProperty(name="Bake Folder", subtype="DIR_PATH", default="//fite_bake/",
+                             options=PATH_OPTIONS)
     bake_ply: BoolProperty(name="PLY per Frame", default=False)
     bake_alembic: BoolProperty(name="Alembic", default=False)
     train_kind: EnumProperty(name="Stage", default="AVATAR", items=[
         ("TEMPLATE", "Template", "stage one: the implicit template (fite template train)"),
         ("AVATAR", "Avatar", "stage two: the point avatar (fite avatar train)")])
-    subject_dir: StringProperty(name="Subject", subtype="DIR_PATH",
+    subject_dir: StringProperty(name="Subject", subtype="DIR_PATH", options=PATH_OPTIONS,
                                 description="a subject folder (subject.toml, train/, test/)")
-    template_path: StringProperty(name="Template", subtype="FILE_PATH",
+    template_path: StringProperty(name="Template", subtype="FILE_PATH", options=PATH_OPTIONS,
                                   description="the clothed template .npz (stage two input)")
     profile: EnumProperty(name="Profile", items=PROFILE_ITEMS, default="cpu")
-    train_out: StringProperty(name="Run Folder", subtype="DIR_PATH", default="//fite_run/")
+    train_out: StringProperty(name="Run Folder", subtype="DIR_PATH", default="//fite_run/",
+                              options=PATH_OPTIONS)
     joint: EnumProperty(name="Joint", items=JOINT_ITEMS, default="L_shoulder")
-    field_path: StringProperty(name="Skinning Field", subtype="FILE_PATH")
+    field_path: StringProperty(name="Skinning Field", subtype="FILE_PATH", options=PATH_OPTIONS)
     slice_axis: EnumProperty(name="Slice Normal", default="Z", items=[
         ("X", "X", "a sagittal slice"), ("Y", "Y", "a horizontal slice"),
         ("Z", "Z", "a frontal slice")])
@@ -111,11 +116,20 @@ def _fite_error() -> type[Exception]:
 
 
 class _Reporting:
-    """Mixin: run ``self._run(context)``; FiteError / missing modules -> one-line report."""
+    """Mixin: check the Python packages ``requires`` names, run ``self._run(context)``;
+    FiteError / missing modules -> one-line report."""
+
+    requires: tuple[str, ...] = ("numpy", "torch", "fite_core")
 
     def execute(self, context):
         try:
+            _require(list(self.requires))
             return self._run(context)
+        except ModuleNotFoundError as exc:  # a package the list did not foresee
+            missing = missing_dependencies() or [str(exc.name)]
+            self.report({"ERROR"}, f"missing Python packages: {', '.join(missing)} (install "
+                                   "them in the FITE extension's preferences)")
+            return {"CANCELLED"}
         except (_fite_error(), ImportError, ValueError, OSError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -230,7 +244,7 @@ class FITE_OT_load_avatar(_Reporting, bpy.types.Operator):
     bl_label = "Load Avatar"
     bl_options = {"REGISTER", "UNDO"}
 
-    directory: StringProperty(name="Run Folder", subtype="DIR_PATH")
+    directory: StringProperty(name="Run Folder", subtype="DIR_PATH", options=PATH_OPTIONS)
     armature: StringProperty(name="Armature", description="armature object name "
                              "(default: the panel's armature or the active object)")
     mode: EnumProperty(name="Show As", items=MODE_ITEMS, default="POINTS")
@@ -245,7 +259,6 @@ class FITE_OT_load_avatar(_Reporting, bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def _run(self, context):
-        _require(["torch", "fite_core"])
         if not self.directory:
             raise ValueError("choose a run folder")
         arm = _pick_armature(context, self.armature)
@@ -275,7 +288,7 @@ class FITE_OT_bake(_Reporting, bpy.types.Operator):
     bl_options = {"REGISTER"}
 
     object: StringProperty(name="Avatar Object")
-    directory: StringProperty(name="Folder", subtype="DIR_PATH")
+    directory: StringProperty(name="Folder", subtype="DIR_PATH", options=PATH_OPTIONS)
     frame_start: IntProperty(name="Start", default=-1, description="-1 = scene start")
     frame_end: IntProperty(name="End", default=-1, description="-1 = scene end")
     name: StringProperty(name="Name", default="")
@@ -318,8 +331,9 @@ class FITE_OT_bake(_Reporting, bpy.types.Operator):
         if bpy.app.background:
             return self.execute(context)
         try:
+            _require(list(self.requires))
             self._job = self._make_job(context)
-        except (_fite_error(), ValueError, OSError) as exc:
+        except (_fite_error(), ImportError, ValueError, OSError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         wm = context.window_manager
@@ -337,9 +351,14 @@ class FITE_OT_bake(_Reporting, bpy.types.Operator):
 
     def modal(self, context, event):
         if event.type == "ESC":
-            self._job.cancel()
+            res = self._job.cancel()
             self._stop(context)
-            self.report({"WARNING"}, f"bake cancelled after {self._job.done} frames")
+            if res is None:
+                self.report({"WARNING"}, "bake cancelled before its first frame")
+            else:
+                self.report({"WARNING"}, f"bake cancelled: {res.frames} frames kept in "
+                                         f"{res.pc2}")
+                context.window_manager.fite_last_bake = json.dumps(dataclasses.asdict(res))
             return {"CANCELLED"}
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
@@ -393,7 +412,9 @@ def start_training(kind: str, subject: str, profile: str, out: str, template: st
     rt = runtime()
     if rt.training is not None and rt.training.process.poll() is None:
         raise ValueError("a training run is already going; cancel it first")
-    out_p = Path(bpy.path.abspath(out)).resolve()
+    from .bake import absolute_folder
+
+    out_p = absolute_folder(out, "run folder")
     cmd = training_command(kind, str(Path(bpy.path.abspath(subject))), profile, str(out_p),
                            str(Path(bpy.path.abspath(template))) if template else "")
     out_p.parent.mkdir(parents=True, exist_ok=True)
@@ -448,6 +469,23 @@ def set_image(name: str, rgba: np.ndarray) -> Any:
     return img
 
 
+def last_progress_line(path: Path, tail: int = 4096) -> str:
+    """The last progress-bar line of a training subprocess's console log (the stage it is
+    in and how far, e.g. "template: samples + correspondences: 40%| 4/10"), or ""."""
+    if not path.exists():
+        return ""
+    with open(path, "rb") as fh:
+        fh.seek(max(0, path.stat().st_size - tail))
+        text = fh.read().decode("utf-8", "replace")
+    parts = [p.strip() for p in text.replace("\r", "\n").split("\n")]
+    parts = [p for p in parts if p and not p.startswith(("+ ", "fite: warning"))]
+    line = parts[-1] if parts else ""
+    bar = line.find("|")  # drop the drawn bar, keep the label, the percentage and the count
+    if bar > 0 and line.count("|") >= 2:
+        line = line[:bar] + line[line.rindex("|") + 1:]
+    return line[:120]
+
+
 def poll_training() -> float | None:
     """``bpy.app.timers`` callback: progress and loss into ``window_manager.fite_train``."""
     job = runtime().training
@@ -465,7 +503,9 @@ def poll_training() -> float | None:
     rc = job.process.poll()
     status.running = rc is None
     if rc is None:
-        status.message = f"step {status.step}/{status.total}" if job.steps else "starting..."
+        stage = last_progress_line(job.console_log)
+        status.message = f"step {status.step}/{status.total}" if job.steps else \
+            (stage or "starting...")
         return 1.0
     read_log(job)
     if rc == 0:
@@ -499,10 +539,10 @@ class FITE_OT_train_start(_Reporting, bpy.types.Operator):
     kind: EnumProperty(name="Stage", items=[("TEMPLATE", "Template", ""),
                                             ("AVATAR", "Avatar", ""), ("PANEL", "Panel", "")],
                        default="PANEL")
-    subject: StringProperty(name="Subject", subtype="DIR_PATH")
-    template: StringProperty(name="Template", subtype="FILE_PATH")
+    subject: StringProperty(name="Subject", subtype="DIR_PATH", options=PATH_OPTIONS)
+    template: StringProperty(name="Template", subtype="FILE_PATH", options=PATH_OPTIONS)
     profile: StringProperty(name="Profile", default="")
-    out: StringProperty(name="Run Folder", subtype="DIR_PATH")
+    out: StringProperty(name="Run Folder", subtype="DIR_PATH", options=PATH_OPTIONS)
 
     def _run(self, context):
         s = _settings(context)
@@ -606,6 +646,7 @@ class FITE_OT_template_weights(_Reporting, bpy.types.Operator):
     bl_idname = "fite.template_weights"
     bl_label = "Colour by Joint Weight"
     bl_options = {"REGISTER", "UNDO"}
+    requires = ("numpy", "fite_core")
 
     joint: StringProperty(name="Joint", default="")
 
@@ -626,7 +667,6 @@ class FITE_OT_field_slice(_Reporting, bpy.types.Operator):
     bl_label = "Skinning Field Slice"
 
     def _run(self, context):
-        _require(["torch", "fite_core"])
         from fite_core.eval.pictures import field_slice_image
         from fite_core.skinning.diffused import SkinningField
 
@@ -687,7 +727,7 @@ class FITE_OT_features_pca(_Reporting, bpy.types.Operator):
         pobj = bpy.data.objects.new("FITE Features", mesh)
         pobj.rotation_euler = Y_UP_TO_Z_UP_EULER
         context.collection.objects.link(pobj)
-        avatar_object.add_points_modifier(pobj)
+        avatar_object.add_points_modifier(pobj, avatar_object.splat_radius(state.points_np))
         return {"FINISHED"}
 
 

@@ -278,6 +278,15 @@ def draw_dependencies(layout: Any) -> None:
         row.label(text=dep.version if dep.found else "missing")
 
 
+def python_path_changed(prefs: Any, context: Any) -> None:
+    """Update callback of the environment path: put its site-packages on ``sys.path`` now.
+
+    A named function, not a lambda: Blender evaluates the (string) property annotations in
+    a namespace whose globals a lambda would keep, so a lambda could not see this module's
+    names when called (``NameError: name 'apply_paths' is not defined``)."""
+    apply_paths()
+
+
 class FitePreferences(bpy.types.AddonPreferences):
     bl_idname = addon_package()
 
@@ -285,7 +294,7 @@ class FitePreferences(bpy.types.AddonPreferences):
         name="Python Environment", subtype="DIR_PATH",
         description="site-packages folder (or venv root) of a Python "
                     f"{sys.version_info[0]}.{sys.version_info[1]} environment with torch",
-        update=lambda self, ctx: apply_paths())
+        update=python_path_changed)
     torch_index: EnumProperty(
         name="torch Build", default="CPU",
         items=[("CPU", "CPU", "the CPU-only torch build (small)"),

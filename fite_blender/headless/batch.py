@@ -90,6 +90,49 @@ def setup_render(scene: Any, height: int, samples: int) -> None:
     scene.world.color = (0.3, 0.3, 0.32)
 
 
+def frame_camera(scene: Any, obj: Any, frames: tuple[int, int], fill: float = 0.85,
+                 samples: int = 5) -> None:
+    """Aim the scene camera (looking along +Y, the way the figure faces) so that ``obj`` at
+    every frame of ``frames`` fits the image, its height filling ``fill`` of it."""
+    import bpy
+    import numpy as np
+
+    cam = scene.camera
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    frame_now = scene.frame_current
+    for f in sorted({int(round(x)) for x in np.linspace(frames[0], frames[1], samples)}):
+        scene.frame_set(f)
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        ev = obj.evaluated_get(depsgraph)
+        mesh = ev.to_mesh()
+        if len(mesh.vertices) == 0:  # points made by geometry nodes: the vertices they show
+            ev.to_mesh_clear()
+            ev, mesh = None, obj.data
+        co = np.empty(len(mesh.vertices) * 3, np.float32)
+        mesh.vertices.foreach_get("co", co)
+        if ev is not None:
+            ev.to_mesh_clear()
+        m = np.asarray(obj.matrix_world, dtype=np.float64)
+        world = co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3]
+        lo, hi = np.minimum(lo, world.min(0)), np.maximum(hi, world.max(0))
+    scene.frame_set(frame_now)
+    if not np.all(np.isfinite(lo)):
+        return
+    centre, size = (lo + hi) / 2.0, hi - lo
+    aspect = scene.render.resolution_x / scene.render.resolution_y
+    # the sensor (36 mm) spans the image's longer side; the portrait image is taller
+    half_fov_v = math.atan(cam.data.sensor_width / 2.0 / cam.data.lens)
+    half_fov_h = math.atan(math.tan(half_fov_v) * aspect)
+    dist = max(size[2] / 2.0 / fill / math.tan(half_fov_v),
+               size[0] / 2.0 / fill / math.tan(half_fov_h))
+    cam.data.sensor_fit = "VERTICAL"
+    cam.data.sensor_height = cam.data.sensor_width
+    cam.location = (float(centre[0]), float(lo[1] - dist), float(centre[2]))
+    cam.rotation_euler = (math.radians(90), 0.0, 0.0)
+    cam.data.clip_end = max(100.0, 4.0 * dist)
+    bpy.context.view_layer.update()
+
+
 def render_frames(scene: Any, out_dir: Path, frames: tuple[int, int]) -> list[str]:
     import bpy
 
@@ -165,6 +208,7 @@ def run(args: argparse.Namespace) -> int:
         if args.render:
             setup_render(scene, args.resolution, args.samples)
             frames = args.frames or (scene.frame_start, scene.frame_start)
+            frame_camera(scene, obj, frames)
             info["rendered"] = render_frames(scene, Path(args.render), frames)
         if args.out:
             out = Path(args.out).resolve()

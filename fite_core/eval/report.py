@@ -14,6 +14,7 @@ import numpy as np
 from fite_core.data.splits import SPLIT_KINDS
 from fite_core.errors import FiteError
 from fite_core.fileio import write_text_atomic
+from fite_core.runs import RunFolder
 
 ROW_KEYS: tuple[str, ...] = ("variant", "outfit", "split", "d_cham", "s_cos", "uniformity_cv",
                              "frames")
@@ -71,21 +72,9 @@ def results_tables(rows: Sequence[dict[str, Any]], order: Sequence[str] = ()) ->
 
 
 def read_log(path: Path) -> list[dict[str, Any]]:
-    """The step records (with a finite ``loss``) of a run's ``log.jsonl``."""
-    out = []
-    if not path.exists():
-        return out
-    for line in path.read_text("utf-8").splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        loss = rec.get("loss")
-        if "event" in rec or "step" not in rec or not isinstance(loss, int | float):
-            continue
-        if math.isfinite(float(loss)):
-            out.append(rec)
-    return out
+    """The step records with a finite ``loss`` of a run's ``log.jsonl`` (``path``)."""
+    return [r for r in RunFolder(Path(path).parent).step_records()
+            if isinstance(r.get("loss"), int | float) and math.isfinite(float(r["loss"]))]
 
 
 

@@ -29,7 +29,6 @@ The test split holds interpolation and extrapolation frames: ``splits.toml`` of 
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -42,6 +41,7 @@ from fite_core.data.splits import SPLIT_KINDS, frame_kinds
 from fite_core.errors import FiteError
 from fite_core.eval.report import write_report
 from fite_core.fileio import read_toml, save_config
+from fite_core.runs import RunFolder
 
 VARIANTS: tuple[str, ...] = ("POP+PPE", "FITE-LS", "FITE-NS", "FITE", "LBS")
 """Table S5's rows (POP with UV encoding is not reproduced) plus the LBS baseline."""
@@ -51,8 +51,6 @@ VARIANT_DIRS: dict[str, str] = {"POP+PPE": "pop_ppe", "FITE-LS": "fite_ls",
 
 D_CHAM_SCALE = 1e5
 
-FIELD_RESOLUTION: dict[str, int] = {"tiny": 16, "cpu": 96, "paper": 256}
-"""Diffused-field grid per profile (the reference's is 256^3)."""
 
 
 
@@ -63,7 +61,7 @@ class EvalConfig:
     ``profile`` picks every trainer's profile (``tiny``, ``cpu``, ``paper``); ``split`` the
     subjects' folder evaluated (``test`` holds interpolation and extrapolation frames);
     ``max_frames`` caps the frames per (outfit, split kind), 0 = all; ``field_resolution``
-    0 = :data:`FIELD_RESOLUTION` of the profile.
+    0 = the stage-one profile's ``field_resolution``.
     """
 
     profile: str = "cpu"
@@ -134,22 +132,8 @@ def variant_run(report_dir: str | Path, subject_name: str, variant: str) -> Vari
 
 
 def run_finished(run_dir: Path | None) -> bool:
-    """A run folder whose ``log.jsonl`` ends with ``{"event": "done"}`` at its total and that
-    holds ``checkpoint.pt``."""
-    if run_dir is None:
-        return False
-    log = run_dir / "log.jsonl"
-    if not (run_dir / "checkpoint.pt").exists() or not log.exists():
-        return False
-    last = None
-    for line in log.read_text("utf-8").splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        last = rec
-    return bool(last and last.get("event") == "done"
-                and int(last.get("step", -1)) >= int(last.get("total", 0)))
+    """A run folder with a checkpoint whose log ends with ``done`` at its total."""
+    return run_dir is not None and RunFolder(run_dir).finished()
 
 
 
@@ -229,7 +213,7 @@ def prepare_template(subject_dir: str | Path, variant: str, report_dir: str | Pa
         else:
             from fite_core.skinning.diffused import SkinningField
 
-            res = config.field_resolution or FIELD_RESOLUTION.get(config.profile, 96)
+            res = config.field_resolution or tcfg.field_resolution
             fpath = diffused_field_path(report_dir, body, res, progress)
             if not run_finished(vr.template_run):
                 train_template(subject.root, vr.template_run, tcfg, field_path=fpath,

@@ -10,13 +10,14 @@ Coordinates are written as given (body space, Y-up); Blender's side converts at 
 
 from __future__ import annotations
 
+import os
 import struct
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from fite_core.errors import FiteError
-from fite_core.fileio import atomic_path
 
 PC2_MAGIC = b"POINTCACHE2\0"
 
@@ -41,12 +42,74 @@ def _frames(frames: np.ndarray, field: str = "frames") -> np.ndarray:
 def write_pc2(path: str | Path, frames: np.ndarray, start: float = 0.0,
               sample_rate: float = 1.0) -> None:
     """Write ``frames [T, N, 3]`` as a PC2 file (atomically)."""
-    arr = np.ascontiguousarray(_frames(frames), dtype="<f4")
-    header = PC2_HEADER.pack(PC2_MAGIC, 1, arr.shape[1], float(start), float(sample_rate),
-                             arr.shape[0])
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        fh.write(header)
-        fh.write(arr.tobytes())
+    arr = _frames(frames)
+    with PC2Writer(path, arr.shape[1], start, sample_rate) as writer:
+        for frame in arr:
+            writer.append(frame)
+
+
+class PC2Writer:
+    """A PC2 file written frame by frame, so a long bake keeps one frame in memory.
+
+    Frames go to a temporary file beside ``path``; :meth:`close` writes the sample count
+    into the header and renames the file onto ``path``, so ``path`` only ever holds a
+    complete cache (of the frames appended so far). :meth:`abort` drops the temporary file.
+    Use as a context manager: an exception aborts, a normal exit closes.
+    """
+
+    def __init__(self, path: str | Path, points: int, start: float = 0.0,
+                 sample_rate: float = 1.0) -> None:
+        self.path = Path(path)
+        self.points = int(points)
+        self.start = float(start)
+        self.sample_rate = float(sample_rate)
+        self.samples = 0
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = self.path.with_name(f".{self.path.name}.partial")
+        self._fh: Any = open(self._tmp, "wb")  # noqa: SIM115 - closed by close() / abort()
+        self._fh.write(self._header())
+
+    def _header(self) -> bytes:
+        return PC2_HEADER.pack(PC2_MAGIC, 1, self.points, self.start, self.sample_rate,
+                               self.samples)
+
+    def append(self, frame: np.ndarray) -> None:
+        """Add one frame ``[N, 3]``."""
+        arr = _frames(frame)
+        if arr.shape != (1, self.points, 3):
+            raise FiteError("wrong shape", path=self.path, field="frame",
+                            expected=f"[{self.points},3]", found=str(list(arr.shape[1:])))
+        self._fh.write(np.ascontiguousarray(arr[0], dtype="<f4").tobytes())
+        self.samples += 1
+
+    def close(self) -> Path:
+        """Finish the header and move the cache onto ``path`` (atomically); returns it."""
+        if self._fh is None:
+            return self.path
+        self._fh.seek(0)
+        self._fh.write(self._header())
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+        self._fh.close()
+        self._fh = None
+        os.replace(self._tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        """Drop what was written (``path`` keeps what it held before)."""
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+        self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> PC2Writer:
+        return self
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
 
 
 

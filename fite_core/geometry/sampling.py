@@ -125,3 +125,17 @@ def sample_template_points(v: np.ndarray, f: np.ndarray, n: int, oversample: int
                         found=repr(method))
     sel = sel.numpy()
     return cand[sel].astype(np.float32), nrm[sel].astype(np.float32)
+
+
+def point_spacing(points: np.ndarray, sample: int = 4000, seed: int = 0) -> float:
+    """The typical distance between neighbouring points of ``points [N, 3]``: the median
+    nearest-neighbour distance (over at most ``sample`` points); 0 for fewer than 2 points."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) < 2:
+        return 0.0
+    rng = np.random.default_rng(seed)
+    probe = pts if len(pts) <= sample else pts[rng.choice(len(pts), sample, replace=False)]
+    dist, _ = cKDTree(pts).query(probe, k=2)
+    return float(np.median(dist[:, 1]))

@@ -190,23 +190,9 @@ def trilinear_stencil(
 # ---------------------------------------------------------------- the operator
 
 
-def _diff(x: torch.Tensor, dim: int) -> torch.Tensor:
-    """Forward difference along ``dim`` (one shorter)."""
-    n = x.shape[dim]
-    return x.narrow(dim, 1, n - 1) - x.narrow(dim, 0, n - 1)
 
 
 
-def _diff_t(y: torch.Tensor, dim: int) -> torch.Tensor:
-    """Adjoint of :func:`_diff` (one longer): ``out[i] = y[i-1] - y[i]``."""
-    nd = y.ndim
-    pad_lo = [0, 0] * nd
-    pad_hi = [0, 0] * nd
-    # F.pad pads from the last dimension backwards
-    pos = 2 * (nd - 1 - dim)
-    pad_lo[pos] = 1
-    pad_hi[pos + 1] = 1
-    return F.pad(y, pad_lo) - F.pad(y, pad_hi)
 
 
 
@@ -301,17 +287,6 @@ class GridOperator:
                 d = x.narrow(dim, a, 1) - x.narrow(dim, b, 1)
                 out.narrow(dim, a, 1).sub_(d)
                 out.narrow(dim, b, 1).add_(d)
-        return out
-
-    def _reg_reference(self, x: torch.Tensor) -> torch.Tensor:
-        """The same operator written term by term (slow; for tests)."""
-        fx, fy, fz = _diff(x, 0), _diff(x, 1), _diff(x, 2)
-        ax = _diff_t(_diff(fx, 0), 0) + 2.0 * _diff_t(_diff(fx, 1), 1) \
-            + 2.0 * _diff_t(_diff(fx, 2), 2)
-        out = _diff_t(ax, 0)
-        ay = _diff_t(_diff(fy, 1), 1) + 2.0 * _diff_t(_diff(fy, 2), 2)
-        out += _diff_t(ay, 1)
-        out += _diff_t(_diff_t(_diff(fz, 2), 2), 2)
         return out
 
     def apply(self, x: torch.Tensor) -> torch.Tensor:

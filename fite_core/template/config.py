@@ -65,7 +65,8 @@ class TemplateTrainConfig:
 
     Data: ``train_motions`` keeps only frames of those motions (name prefixes; empty = all),
     at most ``max_train_frames`` of them (0 = all); ``field`` is the skinning field
-    (``diffused``, ``nearest``, ``learned`` or a path; :mod:`fite_core.template.fields`).
+    (``diffused``, ``nearest``, ``learned`` or a path; :mod:`fite_core.template.fields`); a
+    diffused field the run builds for itself has ``field_resolution`` nodes per axis.
     Schedule: ``steps`` iterations of ``batch_frames`` frames x ``points_per_frame`` samples,
     Adam ``lr``, decayed linearly to ``lr * lr_final`` over the last ``1 - lr_decay_start`` of
     the run; occupancy of the candidates aggregated by a soft max (``soft_blend``).
@@ -90,6 +91,7 @@ class TemplateTrainConfig:
     max_train_frames: int = 0
     train_motions: tuple = ()
     field: str = "diffused"
+    field_resolution: int = 96
     soft_blend: float = 5.0
     init_bones: tuple = TRAIN_INIT_BONES
     cache_correspondences: bool = True
@@ -114,6 +116,7 @@ PROFILES: dict[str, dict[str, Any]] = {
     # the published sizes and schedule (for a GPU): SNARF's network, 8000 iterations of 8
     # frames x one full draw (5000 surface + 625 uniform + hand samples), Adam 1e-3
     "paper": dict(network=dict(width=256, depth=8, skip_layer=4, weight_norm=True),
+                  field_resolution=256,
                   samples=dict(n_surface=5000, n_focus=500), steps=8000, batch_frames=8,
                   points_per_frame=6125, pool_draws=4, lr_decay_start=1.0,
                   checkpoint_every=500, log_every=20, eval_every=1000, eval_frames=16,
@@ -138,7 +141,8 @@ PROFILES: dict[str, dict[str, Any]] = {
     # tests: a few seconds
     "tiny": dict(network=dict(width=32, depth=4, skip_layer=2), samples=dict(n_surface=200,
                                                                             n_focus=20),
-                 search=dict(max_steps=30), steps=8, batch_frames=2, points_per_frame=128,
+                 search=dict(max_steps=30), field_resolution=16, steps=8, batch_frames=2,
+                 points_per_frame=128,
                  pool_draws=1, checkpoint_every=4, log_every=1, eval_every=4, eval_frames=2,
                  eval_points=100, extract=dict(coarse_res=16, low_res=32, high_res=64,
                                                n_points=500)),

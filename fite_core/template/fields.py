@@ -33,9 +33,10 @@ def run_field_spec(run_dir: str | Path, field_path: str | Path | None = None) ->
     return "diffused"
 
 
-def resolve_field(body: BodyModel, run_dir: str | Path, spec: str, progress: bool = True
-                  ) -> tuple[Any, Path | None]:
-    """The skinning field named by ``spec`` (see :data:`FIELD_CHOICES`) for ``run_dir``.
+def resolve_field(body: BodyModel, run_dir: str | Path, spec: str, progress: bool = True,
+                  resolution: int = 96) -> tuple[Any, Path | None]:
+    """The skinning field named by ``spec`` (see :data:`FIELD_CHOICES`) for ``run_dir``; a
+    diffused field built here has ``resolution`` nodes per axis.
 
     Returns ``(field, path or None)``; refuses another body's field.
     """
@@ -61,7 +62,10 @@ def resolve_field(body: BodyModel, run_dir: str | Path, spec: str, progress: boo
         if path.exists():
             field = SkinningField.load(path, body=body)
         else:
-            field = build_diffused_field(body, DiffusedFieldConfig(), progress=progress)
+            coarsest = min(DiffusedFieldConfig.coarsest, max(4, resolution // 2))
+            field = build_diffused_field(body, DiffusedFieldConfig(resolution=resolution,
+                                                                   coarsest=coarsest),
+                                         progress=progress)
             field.save(path)
     else:
         path = Path(spec)
@@ -78,7 +82,11 @@ def load_or_build_field(body: BodyModel, run_dir: str | Path, field_path: str | 
                         progress: bool = True) -> tuple[Any, Path | None]:
     """The skinning field of a run: ``field_path`` (a name of :data:`FIELD_CHOICES` or a
     path) if given, else the one the run was trained with. Refuses another body's field."""
-    return resolve_field(body, run_dir, run_field_spec(run_dir, field_path), progress)
+    cfg_path = Path(run_dir) / CONFIG_FILE
+    resolution = int(read_toml(cfg_path).get("field_resolution", 96)) if cfg_path.exists() \
+        else 96
+    return resolve_field(body, run_dir, run_field_spec(run_dir, field_path), progress,
+                         resolution)
 
 
 def field_spec_text(spec: str | Path) -> str:

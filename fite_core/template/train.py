@@ -226,7 +226,8 @@ def train_template(
         device = default_device()
         paths = training_frames(subject, cfg)
         if field is None:
-            field, _ = resolve_field(body, run.path, cfg.field, progress)
+            field, _ = resolve_field(body, run.path, cfg.field, progress,
+                                     cfg.field_resolution)
         check_field_body(field, body, subject.root / "subject.toml")
         cache = run.path / "cache"
         init_bones = cfg.init_bones

@@ -1,0 +1,54 @@
+"""The trained avatar: posing points and meshes, budgets, bad input."""
+
+import numpy as np
+import pytest
+
+from fite_core.avatar.model import Avatar
+from fite_core.errors import FiteError
+
+
+def test_pose_rejects_bad_input(tiny_avatar):
+    av = Avatar.load(tiny_avatar.run)
+    with pytest.raises(FiteError, match="poses"):
+        av.pose(np.zeros((2, 69)), np.zeros((2, 3)))
+    with pytest.raises(FiteError, match="transl"):
+        av.pose(np.zeros((2, 72)), np.zeros((3, 3)))
+    bad = np.zeros((2, 72))
+    bad[1, 7] = np.nan
+    with pytest.raises(FiteError, match="non-finite"):
+        av.pose(bad, np.zeros((2, 3)))
+    with pytest.raises(FiteError, match="non-finite"):
+        av.pose_mesh(np.zeros((1, 72)), np.full((1, 3), np.inf))
+    with pytest.raises(FiteError):
+        av.pose(np.zeros((1, 72)), np.zeros((1, 3)), points=0)
+    with pytest.raises(FiteError, match="no checkpoint"):
+        Avatar.load(tiny_avatar.root)
+
+
+def test_pose_shapes_budget_and_mesh(tiny_avatar):
+    av = Avatar.load(tiny_avatar.run)
+    poses = np.random.default_rng(3).normal(0, 0.2, (3, 72))
+    transl = np.random.default_rng(4).normal(0, 0.2, (3, 3))
+    p, n = av.pose(poses, transl)
+    assert p.shape == n.shape == (3, av.num_points, 3) and p.dtype == np.float32
+    assert np.allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-4)
+    # batching over frames changes nothing; a budget is a fixed subset of the same points
+    p1, _ = av.pose(poses[1:2], transl[1:2])
+    assert np.allclose(p1[0], p[1], atol=1e-5)
+    small, _ = av.pose(poses, transl, points=50)
+    assert small.shape == (3, 50, 3)
+    dist = np.linalg.norm(small[1][:, None] - p[1][None], axis=-1).min(1)
+    assert dist.max() < 1e-5
+    assert np.array_equal(av.pose(poses, transl, points=50)[0], small)
+    mv = av.pose_mesh(poses, transl)
+    assert mv.shape == (3, len(av.mesh_vertex_index), 3)
+    assert av.mesh_faces.max() == mv.shape[1] - 1
+    assert av.posmaps(poses[0]).shape == (4, 3, 32, 32)
+
+
+def test_missing_run_folder_and_checkpoint_are_named(tmp_path, tiny_avatar):
+    with pytest.raises(FiteError, match="avatar run folder not found"):
+        Avatar.load(tmp_path / "no_such_run")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FiteError, match="no checkpoint in the run folder"):
+        Avatar.load(tmp_path / "empty")

@@ -1,0 +1,25 @@
+"""``fite template train`` with another skinning field, ``fite template info``."""
+
+from fite_core.cli import main as fite_main
+from fite_core.template.extract import extract_run
+from fite_core.template.train import load_run_config
+from tests.helpers import write_posed_subject
+
+
+def test_field_switch_trains_and_extracts_with_the_runs_field(tmp_path, open_body, capsys):
+    subj = write_posed_subject(tmp_path / "subj", open_body, 2, 0)
+    run = tmp_path / "ns"
+    assert fite_main(["template", "train", "--subject", str(subj), "--profile", "tiny",
+                      "--out", str(run), "--field", "nearest", "--steps", "3", "--quiet",
+                      "--json"]) == 0
+    cfg = load_run_config(run)
+    assert cfg.field == "nearest"
+    tpl, _ = extract_run(run, tmp_path / "ns.npz", n_points=200)
+    assert tpl.field_id.startswith("nearest")  # the run's field, nothing built
+    assert not (run / "field.npz").exists()
+    capsys.readouterr()
+    assert fite_main(["template", "train", "--subject", str(subj), "--profile", "tiny",
+                      "--out", str(tmp_path / "bad"), "--field", str(tmp_path / "none.npz"),
+                      "--quiet"]) != 0
+    err = capsys.readouterr().err
+    assert "skinning field not found" in err and "none.npz" in err
