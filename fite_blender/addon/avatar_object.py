@@ -128,16 +128,21 @@ def points_node_group(radius: float = DEFAULT_RADIUS) -> Any:
     return ng
 
 
+def _new_principled_material(name: str) -> tuple[Any, Any]:
+    """``(material, its Principled BSDF node)`` of a new node material ``name``."""
+    mat = bpy.data.materials.new(name)
+    if mat.node_tree is None:  # Blender < 5: node trees are opt-in
+        mat.use_nodes = True
+    return mat, next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+
+
 def points_material() -> Any:
     """A material colouring points by their ``fite_normal`` attribute (n * 0.5 + 0.5)."""
     mat = bpy.data.materials.get(MATERIAL)
     if mat is not None:
         return mat
-    mat = bpy.data.materials.new(MATERIAL)
-    if mat.node_tree is None:  # Blender < 5: node trees are opt-in
-        mat.use_nodes = True
+    mat, bsdf = _new_principled_material(MATERIAL)
     nodes, links = mat.node_tree.nodes, mat.node_tree.links
-    bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
     attr = nodes.new("ShaderNodeAttribute")
     attr.attribute_name = NORMAL_ATTR
     attr.location = (-600, 200)
@@ -230,10 +235,7 @@ def surface_material() -> Any:
     mat = bpy.data.materials.get(SURFACE_MATERIAL)
     if mat is not None:
         return mat
-    mat = bpy.data.materials.new(SURFACE_MATERIAL)
-    if mat.node_tree is None:  # Blender < 5: node trees are opt-in
-        mat.use_nodes = True
-    bsdf = next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    mat, bsdf = _new_principled_material(SURFACE_MATERIAL)
     bsdf.inputs["Base Color"].default_value = (0.55, 0.6, 0.72, 1.0)
     bsdf.inputs["Roughness"].default_value = 0.65
     mat.diffuse_color = (0.55, 0.6, 0.72, 1.0)

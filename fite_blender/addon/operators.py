@@ -267,6 +267,23 @@ class FITE_OT_load_avatar(_Reporting, bpy.types.Operator):
         return {"FINISHED"}
 
 
+class FITE_OT_use_shipped_avatar(_Reporting, bpy.types.Operator):
+    """Fill in the folder of the avatar shipped with the extension (a dress on the open body)"""
+
+    bl_idname = "fite.use_shipped_avatar"
+    bl_label = "Shipped Avatar"
+
+    def _run(self, context):
+        from fite_core.avatar.model import shipped_avatar_dir
+
+        path = shipped_avatar_dir()
+        if not (path / "checkpoint.pt").exists():
+            raise ValueError(f"{path}: the shipped avatar is missing from this installation")
+        _settings(context).run_dir = str(path)
+        self.report({"INFO"}, f"avatar run: {path}")
+        return {"FINISHED"}
+
+
 # ---------------------------------------------------------------- bake
 
 
@@ -733,8 +750,9 @@ class FITE_OT_features_pca(_Reporting, bpy.types.Operator):
 
 CLASSES = (
     FiteSceneSettings, FiteTrainingStatus, FITE_OT_import_motion, FITE_OT_load_avatar,
-    FITE_OT_bake, FITE_OT_train_start, FITE_OT_train_cancel, FITE_OT_template_show,
-    FITE_OT_template_weights, FITE_OT_field_slice, FITE_OT_posmaps, FITE_OT_features_pca,
+    FITE_OT_use_shipped_avatar, FITE_OT_bake, FITE_OT_train_start, FITE_OT_train_cancel,
+    FITE_OT_template_show, FITE_OT_template_weights, FITE_OT_field_slice, FITE_OT_posmaps,
+    FITE_OT_features_pca,
 )
 
 

@@ -62,7 +62,9 @@ class FITE_PT_avatar(_FitePanel, bpy.types.Panel):
     def draw(self, context):
         layout, s = self.layout, context.scene.fite
         _missing_box(layout, ("torch", "scipy", "fite_core"))
-        layout.prop(s, "run_dir")
+        row = layout.row(align=True)
+        row.prop(s, "run_dir")
+        row.operator("fite.use_shipped_avatar", text="", icon="PACKAGE")
         layout.prop(s, "armature")
         row = layout.row()
         row.prop(s, "mode", expand=True)

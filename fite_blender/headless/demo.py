@@ -17,7 +17,6 @@ import json
 import shutil
 import time
 from collections.abc import Callable
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +25,6 @@ import numpy as np
 from fite_core.errors import FiteError
 from fite_core.fileio import load_npz, require_array, save_config, save_npz_atomic
 
-DEMO_ASSET = "demo_avatar"
 HOLDOUT_FILE = "holdout.npz"
 RECIPE_FILE = "recipe.toml"
 
@@ -49,7 +47,9 @@ class DemoRecipe:
 
 def default_avatar_dir() -> Path:
     """Where the shipped default avatar lives (inside the installed fite_core)."""
-    return Path(str(resources.files("fite_core") / "assets" / DEMO_ASSET))
+    from fite_core.avatar.model import shipped_avatar_dir
+
+    return shipped_avatar_dir()
 
 
 # ------------------------------------------------------------------ retraining

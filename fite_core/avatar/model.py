@@ -28,6 +28,18 @@ from fite_core.geometry.mesh import compact_faces, smooth_vertex_values, smoothi
 from fite_core.runs import CHECKPOINT_FILE, CONFIG_FILE, load_checkpoint_file
 from fite_core.template.package import ClothedTemplate
 
+SHIPPED_AVATAR = "demo_avatar"
+
+
+def shipped_avatar_dir() -> Path:
+    """The avatar shipped with fite_core (a dress trained on the open body; ``fite demo
+    --retrain`` rebuilds it), wherever fite_core is installed (a checkout, a wheel, the
+    Blender extension's site-packages)."""
+    from importlib import resources
+
+    return Path(str(resources.files("fite_core") / "assets" / SHIPPED_AVATAR))
+
+
 CHECKPOINT_FORMAT = "fite-avatar-1"
 
 

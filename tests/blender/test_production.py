@@ -242,3 +242,13 @@ def test_missing_dependency_is_named(tmp_path):
     assert "REPORT Error: missing Python packages: torch" in out.stdout, (out.stdout,
                                                                           out.stderr)
     assert "preferences" in out.stdout
+
+
+def test_shipped_avatar_button_fills_the_run_folder(scene):
+    """An artist finds an avatar without knowing where the extension unpacked it."""
+    from fite_core.avatar.model import shipped_avatar_dir
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    assert bpy.ops.fite.use_shipped_avatar() == {"FINISHED"}
+    run_dir = Path(bpy.context.scene.fite.run_dir)
+    assert run_dir == shipped_avatar_dir() and (run_dir / "checkpoint.pt").is_file()
