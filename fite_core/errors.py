@@ -33,6 +33,7 @@ class FiteError(Exception):
         elif found is not None:
             text += f" (found {found})"
         super().__init__(text)
+        self.message = message
         self.path = None if path is None else str(path)
         self.field = field
         self.expected = expected

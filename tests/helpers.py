@@ -363,7 +363,7 @@ def write_ball_subject(root: Path, frames: int = 2, n: int = 300) -> Path:
     """A subject 'ball' whose scans are spheres (:func:`sphere_frame`), ``frames`` per split."""
     return write_subject(root, {split: [sphere_frame(f"{i:04d}", n, seed=i)
                                         for i in range(frames)] for split in ("train", "test")},
-                         name="ball", outfit="none", betas=(0.5, -1.0))
+                         name="ball", outfit="none", shape={"beta0": 0.5, "beta1": -1.0})
 
 
 def write_two_kind_subject(root: Path) -> Path:

@@ -7,6 +7,9 @@ T-pose with identity rest rotations). The armature object carries
 to the armature with an identity transform, so its local coordinates are body coordinates
 too.
 
+Shapes: :func:`reshape_rig` moves the bones and the mesh's rest vertices to another shape of
+the body, keeping the pose.
+
 Poses: the rig arithmetic (bone tails, bone-name matching, pose-bone quaternions
 ``M_b^T R_b M_b`` and their inverse) is :mod:`fite_core.body.rig`; this module moves its
 arrays in and out of Blender in bulk. The Armature modifier deforms by vertex groups only
@@ -18,6 +21,8 @@ neither.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -223,12 +228,15 @@ def apply_pose(arm_obj: Any, pose: np.ndarray, transl: np.ndarray | None = None)
     arm_obj.update_tag()
 
 
-def read_pose(arm_obj: Any) -> tuple[np.ndarray, np.ndarray]:
+def read_pose(arm_obj: Any, frame: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The armature's current evaluated pose as SMPL ``(pose [72], transl [3])`` (body frame).
 
     Reads the evaluated pose-bone matrices (so drivers, constraints and animation count) of an
     armature whose armature space is the body frame with a T-pose rest (as built by
-    :func:`build_body_rig`); inverse of :func:`apply_pose`.
+    :func:`build_body_rig`); inverse of :func:`apply_pose`. ``frame`` (a rigid ``[4, 4]``),
+    when given, carries the posed bones from armature space into another body frame first
+    (e.g. the armature object moved away from where it was built: that move becomes part of
+    the root's rotation and translation).
     """
     import bpy
 
@@ -239,7 +247,66 @@ def read_pose(arm_obj: Any) -> tuple[np.ndarray, np.ndarray]:
     parents = _parents_from_armature(arm_obj, names)
     evaluated = arm_obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
     posed = _bone_matrices(evaluated.pose.bones, names, "matrix")
+    if frame is not None:
+        posed = np.asarray(frame, np.float64) @ posed
     return pose_from_bone_matrices(rest, posed, parents)
+
+
+@contextlib.contextmanager
+def _edit_mode(arm_obj: Any) -> Iterator[Any]:
+    """Edit mode on ``arm_obj`` (its ``edit_bones``), then the previous active object and
+    mode back."""
+    import bpy
+
+    view_layer = bpy.context.view_layer
+    previous = view_layer.objects.active
+    previous_mode = previous.mode if previous is not None else "OBJECT"
+    if bpy.context.mode != "OBJECT":
+        bpy.ops.object.mode_set(mode="OBJECT")
+    view_layer.objects.active = arm_obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        yield arm_obj.data.edit_bones
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+        view_layer.objects.active = previous
+        if previous is not None and previous_mode != "OBJECT":
+            bpy.ops.object.mode_set(mode=previous_mode)
+
+
+def reshape_rig(arm_obj: Any, mesh_obj: Any | None, body: BodyModel,
+                keep_pose: bool = True) -> None:
+    """Give a rig made by :func:`build_body_rig` another shape (or scale) of its body.
+
+    The bones move to ``body.joints`` (tails from :func:`fite_core.body.rig.bone_tails`), the
+    skinned mesh's rest vertices become ``body.vertices`` (one ``foreach_set``); with
+    ``keep_pose`` the SMPL pose is read before and set again after, so the figure keeps its
+    pose on the new skeleton (the pose-bone channels depend on the bones' rest frames).
+    """
+    from fite_core.body.rig import bone_tails
+    from fite_core.errors import FiteError
+
+    if mesh_obj is not None and len(mesh_obj.data.vertices) != body.num_vertices:
+        raise FiteError("the mesh is not this body's", path=mesh_obj.name, field="vertices",
+                        expected=str(body.num_vertices), found=str(len(mesh_obj.data.vertices)))
+    pose = read_pose(arm_obj) if keep_pose else None
+    names = _joint_bone_names(arm_obj)
+    heads = body.joints.astype(np.float64)
+    tails = bone_tails(body)
+    with _edit_mode(arm_obj) as edit_bones:
+        for k, name in enumerate(names):  # per bone (24), not per vertex
+            eb = edit_bones[name]
+            eb.head = tuple(heads[k])
+            eb.tail = tuple(tails[k])
+            eb.roll = 0.0
+    if mesh_obj is not None:
+        mesh = mesh_obj.data
+        mesh.vertices.foreach_set("co", body.vertices.astype(np.float32).ravel())
+        mesh.update()
+    arm_obj["fite_body_fingerprint"] = body.fingerprint()
+    if pose is not None:
+        apply_pose(arm_obj, *pose)
+    arm_obj.update_tag()
 
 
 def _fcurve(action: Any, arm_obj: Any, data_path: str, index: int, group: str) -> Any:

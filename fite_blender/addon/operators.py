@@ -98,7 +98,7 @@ def _settings(context: Any) -> FiteSceneSettings:
     return context.scene.fite
 
 
-def _require(modules: list[str]) -> None:
+def require_packages(modules: list[str]) -> None:
     """Stop with one line naming the missing packages (an ImportError: FiteError itself may
     be among what is missing)."""
     missing = [m for m in modules if m in missing_dependencies()]
@@ -107,7 +107,7 @@ def _require(modules: list[str]) -> None:
                           "the FITE extension's preferences)")
 
 
-def _fite_error() -> type[Exception]:
+def fite_error_class() -> type[Exception]:
     try:
         from fite_core.errors import FiteError
     except ImportError:
@@ -115,7 +115,7 @@ def _fite_error() -> type[Exception]:
     return FiteError
 
 
-class _Reporting:
+class Reporting:
     """Mixin: check the Python packages ``requires`` names, run ``self._run(context)``;
     FiteError / missing modules -> one-line report."""
 
@@ -123,14 +123,14 @@ class _Reporting:
 
     def execute(self, context):
         try:
-            _require(list(self.requires))
+            require_packages(list(self.requires))
             return self._run(context)
         except ModuleNotFoundError as exc:  # a package the list did not foresee
             missing = missing_dependencies() or [str(exc.name)]
             self.report({"ERROR"}, f"missing Python packages: {', '.join(missing)} (install "
                                    "them in the FITE extension's preferences)")
             return {"CANCELLED"}
-        except (_fite_error(), ImportError, ValueError, OSError) as exc:
+        except (fite_error_class(), ImportError, ValueError, OSError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
 
@@ -159,8 +159,7 @@ def import_motion(context: Any, path: str | Path, body_spec: str = "open", frame
     scene = context.scene
     body = load_body(body_spec)
     seq = load_motion(find_frame_folder(Path(bpy.path.abspath(str(path)))))
-    if seq.betas is not None and body.shapedirs is not None:
-        body = body.with_betas(seq.betas)
+    body = body.with_smpl_betas(seq.betas)
     seq = seq.retarget(body.joints[0])  # Y-up, the body's pelvis on the motion's path
     if fps_mode == "RESAMPLE":
         seq = seq.resample(scene.render.fps / scene.render.fps_base)
@@ -181,7 +180,7 @@ def import_motion(context: Any, path: str | Path, body_spec: str = "open", frame
     return arm
 
 
-class FITE_OT_import_motion(_Reporting, bpy.types.Operator, ImportHelper):
+class FITE_OT_import_motion(Reporting, bpy.types.Operator, ImportHelper):
     """Import an AMASS .npz or a FITE/POP folder of frames as an SMPL armature"""
 
     bl_idname = "fite.import_motion"
@@ -237,7 +236,7 @@ def _pick_armature(context: Any, name: str) -> Any:
     return obj
 
 
-class FITE_OT_load_avatar(_Reporting, bpy.types.Operator):
+class FITE_OT_load_avatar(Reporting, bpy.types.Operator):
     """Load a trained avatar (a stage-two run folder) onto an armature"""
 
     bl_idname = "fite.load_avatar"
@@ -267,7 +266,7 @@ class FITE_OT_load_avatar(_Reporting, bpy.types.Operator):
         return {"FINISHED"}
 
 
-class FITE_OT_use_shipped_avatar(_Reporting, bpy.types.Operator):
+class FITE_OT_use_shipped_avatar(Reporting, bpy.types.Operator):
     """Fill in the folder of the avatar shipped with the extension (a dress on the open body)"""
 
     bl_idname = "fite.use_shipped_avatar"
@@ -297,7 +296,7 @@ def _active_avatar(context: Any, name: str = "") -> Any:
     return obj
 
 
-class FITE_OT_bake(_Reporting, bpy.types.Operator):
+class FITE_OT_bake(Reporting, bpy.types.Operator):
     """Bake the avatar over the scene frame range to a PC2 cache (Esc cancels)"""
 
     bl_idname = "fite.bake"
@@ -348,9 +347,9 @@ class FITE_OT_bake(_Reporting, bpy.types.Operator):
         if bpy.app.background:
             return self.execute(context)
         try:
-            _require(list(self.requires))
+            require_packages(list(self.requires))
             self._job = self._make_job(context)
-        except (_fite_error(), ImportError, ValueError, OSError) as exc:
+        except (fite_error_class(), ImportError, ValueError, OSError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         wm = context.window_manager
@@ -423,6 +422,14 @@ def training_command(kind: str, subject: str, profile: str, out: str, template: 
                    "--profile", profile, "--out", out]
 
 
+def subprocess_env() -> dict[str, str]:
+    """The environment of a ``fite`` subprocess: this one's, with this Python's ``sys.path``
+    (Blender's packages, the extension's wheels and site-packages) as ``PYTHONPATH``."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p and os.path.isdir(p))
+    return env
+
+
 def start_training(kind: str, subject: str, profile: str, out: str, template: str = ""
                    ) -> TrainingJob:
     """Start training as a subprocess (Blender stays responsive); poll with a timer."""
@@ -436,10 +443,9 @@ def start_training(kind: str, subject: str, profile: str, out: str, template: st
                            str(Path(bpy.path.abspath(template))) if template else "")
     out_p.parent.mkdir(parents=True, exist_ok=True)
     console = out_p.parent / f"{out_p.name}.console.log"
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p and os.path.isdir(p))
     with open(console, "w", encoding="utf-8") as fh:
-        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env)
+        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT,
+                                env=subprocess_env())
     job = TrainingJob(proc, out_p, console, time.time())
     rt.training = job
     if not bpy.app.timers.is_registered(poll_training):
@@ -547,7 +553,7 @@ def cancel_training() -> bool:
     return True
 
 
-class FITE_OT_train_start(_Reporting, bpy.types.Operator):
+class FITE_OT_train_start(Reporting, bpy.types.Operator):
     """Start training in a subprocess (fite template train / fite avatar train)"""
 
     bl_idname = "fite.train_start"
@@ -642,7 +648,7 @@ def color_by_joint(obj: Any, joint: str) -> None:
     mesh.update()
 
 
-class FITE_OT_template_show(_Reporting, bpy.types.Operator):
+class FITE_OT_template_show(Reporting, bpy.types.Operator):
     """Show the canonical clothed template of the active avatar (or the chosen file)"""
 
     bl_idname = "fite.template_show"
@@ -657,7 +663,7 @@ class FITE_OT_template_show(_Reporting, bpy.types.Operator):
         return {"FINISHED"}
 
 
-class FITE_OT_template_weights(_Reporting, bpy.types.Operator):
+class FITE_OT_template_weights(Reporting, bpy.types.Operator):
     """Colour the template by the skinning weight of the chosen joint"""
 
     bl_idname = "fite.template_weights"
@@ -677,7 +683,7 @@ class FITE_OT_template_weights(_Reporting, bpy.types.Operator):
         return {"FINISHED"}
 
 
-class FITE_OT_field_slice(_Reporting, bpy.types.Operator):
+class FITE_OT_field_slice(Reporting, bpy.types.Operator):
     """An image of a slice of the skinning field (weight of the chosen joint)"""
 
     bl_idname = "fite.field_slice"
@@ -698,7 +704,7 @@ class FITE_OT_field_slice(_Reporting, bpy.types.Operator):
         return {"FINISHED"}
 
 
-class FITE_OT_posmaps(_Reporting, bpy.types.Operator):
+class FITE_OT_posmaps(Reporting, bpy.types.Operator):
     """Images of the current frame's four posmaps of the active avatar"""
 
     bl_idname = "fite.posmaps"
@@ -718,7 +724,7 @@ class FITE_OT_posmaps(_Reporting, bpy.types.Operator):
         return {"FINISHED"}
 
 
-class FITE_OT_features_pca(_Reporting, bpy.types.Operator):
+class FITE_OT_features_pca(Reporting, bpy.types.Operator):
     """The avatar's geometric features as PCA colours on its canonical points"""
 
     bl_idname = "fite.features_pca"

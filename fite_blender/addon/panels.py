@@ -1,4 +1,4 @@
-"""View3D > Sidebar > "FITE": Motion, Avatar, Bake, Training, Template panels.
+"""View3D > Sidebar > "FITE": Motion, Avatar, Bake, Scan, Training, Template panels.
 
 Each panel only draws settings (``scene.fite``), status and operator buttons; when a Python
 dependency is missing the panel says which one instead of failing.
@@ -10,7 +10,7 @@ from typing import Any
 
 import bpy
 
-from . import avatar_object
+from . import avatar_object, scan
 from .preferences import missing_dependencies
 
 
@@ -100,6 +100,54 @@ class FITE_PT_bake(_FitePanel, bpy.types.Panel):
             layout.label(text="Last bake: " + last[:80])
 
 
+class FITE_PT_scan(_FitePanel, bpy.types.Panel):
+    bl_label = "Scan"
+    bl_idname = "FITE_PT_scan"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout, s = self.layout, context.scene.fite_scan
+        status = context.window_manager.fite_scan_status
+        running = scan.fit_running()
+        _missing_box(layout, scan.FIT_REQUIRES)
+        obj, hint = scan.find_scan(context)
+        if obj is None:
+            box = layout.box()
+            box.label(text="Select the scan: a mesh object", icon="INFO")
+            box.label(text="imported with File > Import (OBJ, PLY, STL, glTF)")
+        else:
+            layout.label(text=f"Scan: {obj.name} ({len(obj.data.vertices)} vertices)",
+                         icon="OUTLINER_OB_MESH")
+        layout.prop(context.scene.fite, "body")
+        layout.prop(s, "config_path")
+        row = layout.row()
+        row.enabled = not running and obj is not None
+        row.operator("fite.scan_fit", icon="ARMATURE_DATA")
+        row = layout.row()
+        row.enabled = running
+        row.operator("fite.scan_cancel", icon="CANCEL")
+        if status.message:
+            layout.label(text=status.message)
+        rig = scan.fitted_rig(context)
+        if rig is None:
+            return
+        arm, mesh = rig
+        box = layout.box()
+        box.label(text=f"{mesh.name} on {arm.name} ({s.body_spec.rsplit('/', 1)[-1]})",
+                  icon="OUTLINER_OB_ARMATURE")
+        col = box.column(align=True)
+        col.label(text="Shape")
+        for item in s.shape:
+            wide = item.lo < 0.0 or item.hi > 1.0
+            col.prop(item, "value_wide" if wide else "value", text=item.name, slider=True)
+        box.label(text="Pose: edit the armature's bones in Pose Mode")
+        row = box.row()
+        row.enabled = not running
+        row.operator("fite.scan_refit", icon="FILE_REFRESH")
+        box.prop(s, "subject_out")
+        box.operator("fite.scan_write_subject", icon="EXPORT")
+
+
 class FITE_PT_training(_FitePanel, bpy.types.Panel):
     bl_label = "Training"
     bl_idname = "FITE_PT_training"
@@ -154,7 +202,8 @@ class FITE_PT_template(_FitePanel, bpy.types.Panel):
         layout.operator("fite.features_pca", icon="COLOR")
 
 
-CLASSES = (FITE_PT_motion, FITE_PT_avatar, FITE_PT_bake, FITE_PT_training, FITE_PT_template)
+CLASSES = (FITE_PT_motion, FITE_PT_avatar, FITE_PT_bake, FITE_PT_scan, FITE_PT_training,
+           FITE_PT_template)
 
 
 def register() -> None:

@@ -10,10 +10,10 @@
 Nothing here imports torch or fite_core: status comes from ``importlib.util.find_spec`` and
 package metadata, so registration never fails for a missing dependency.
 
-The one piece of process state (the sys.path entries added, the running installer and
-training subprocesses, the live avatars) is a :class:`Runtime` created by :func:`register`
-and dropped by :func:`unregister`; Blender add-ons need it because handlers and timers
-cannot carry Python objects.
+The one piece of process state (the sys.path entries added, the running installer,
+training and scan-fit subprocesses, the live avatars) is a :class:`Runtime` created by
+:func:`register` and dropped by :func:`unregister`; Blender add-ons need it because
+handlers and timers cannot carry Python objects.
 """
 
 from __future__ import annotations
@@ -70,6 +70,7 @@ class Runtime:
     installer_message: str = ""
     live: dict[str, Any] = dataclasses.field(default_factory=dict)
     training: Any = None
+    scan: Any = None  # the Scan panel's fits (scan.ScanSession)
 
 
 _RUNTIME: list[Runtime] = []  # holds at most one Runtime, between register and unregister

@@ -1,13 +1,14 @@
 """The synthetic clothed-human benchmark: Blender's cloth solver on procedural garments.
 
-Runs inside the ``bpy`` module (headless). The open body is rigged (24 SMPL-named bones, by
-the extension's :mod:`fite_blender.addon.armature`) and made a collider; a garment from
-:mod:`fite_core.data.garments` is skinned to the same armature (an Armature modifier BEFORE
-the Cloth modifier, so pinned vertices follow the body) and simulated. Each motion starts
-from FITE's canonical pose: ``settle_frames`` frames held there, then ``blend_frames``
-easing into the motion's first frame, then the motion itself. Only the motion's frames are
-exported, in the scan format of :mod:`fite_core.data.subject` (world space, Y-up, metres):
-scan = posed body + simulated garment, ``scan_pc``/``scan_n`` sampled on the outer surface.
+Runs inside the ``bpy`` module (headless). The open body, shaped by ``SynthConfig.shape``, is
+rigged (24 SMPL-named bones, by the extension's :mod:`fite_blender.addon.armature`) and made
+a collider; a garment from :mod:`fite_core.data.garments`, made around that body, is skinned
+to the same armature (an Armature modifier BEFORE the Cloth modifier, so pinned vertices
+follow the body) and simulated. Each motion starts from FITE's canonical pose:
+``settle_frames`` frames held there, then ``blend_frames`` easing into the motion's first
+frame, then the motion itself. Only the motion's frames are exported, in the scan format of
+:mod:`fite_core.data.subject` (world space, Y-up, metres): scan = posed body + simulated
+garment, ``scan_pc``/``scan_n`` sampled on the outer surface.
 
 Splits: extrapolation = every frame of the held-out motions; interpolation = every
 ``interp_every``-th frame of the training motions. Both go to ``test/``; ``splits.toml`` lists
@@ -44,6 +45,8 @@ from fite_core.data.synthetic import (
     garment_rest_vertices,
     resolve_motions,
     split_of,
+    subject_shape,
+    synth_body,
 )
 from fite_core.errors import FiteError
 from fite_core.fileio import save_config, save_npz_atomic, toml_text, write_text_atomic
@@ -149,13 +152,17 @@ def generate_subject(out: str | Path, cfg: SynthConfig, progress: Callable | Non
 
     ``progress(iterable, desc, total)`` wraps the frame loop (a tqdm bar), or None.
     ``body``: the body to dress (default the open body; a subject.toml then says "open").
+    ``cfg.shape`` shapes it (:func:`~fite_core.data.synthetic.synth_body`): the garment, the
+    rig, the collider and every frame use the shaped body, and subject.toml's ``[shape]``
+    records it, so the subject's ``load_body()`` gives the same body back.
     """
     out = Path(out)
     body_spec = "open"
     if body is None:
-        body = load_body("open")
+        base = load_body("open")
     else:
-        body_spec = "body.npz"
+        base, body_spec = body, "body.npz"
+    body = synth_body(cfg, base)
     motions = resolve_motions(cfg, body)
     names = [n for n, _, _ in motions]
     holdout = set(cfg.holdout_motions) if cfg.holdout_motions else {names[-1]}
@@ -183,8 +190,9 @@ def generate_subject(out: str | Path, cfg: SynthConfig, progress: Callable | Non
     for split in ("train", "test"):
         (out / split).mkdir(exist_ok=True)
     if body_spec != "open":
-        body.save_npz(out / body_spec)
-    info = SubjectInfo(name=out.name, body=body_spec, outfit=cfg.outfit, fps=cfg.fps,
+        base.save_npz(out / body_spec)
+    info = SubjectInfo(name=out.name, body=body_spec, shape=subject_shape(cfg, body),
+                       outfit=cfg.outfit, fps=cfg.fps,
                        notes=f"fite synth: Blender {bpy.app.version_string} cloth, "
                              f"motions {','.join(names)}, held out {','.join(sorted(holdout))}")
     write_subject_info(out, info)

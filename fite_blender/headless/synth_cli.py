@@ -1,11 +1,15 @@
 """``fite synth``: simulate a synthetic clothed subject with Blender's cloth solver.
 
     fite synth --outfit dress --motions walk,run,squat,twist --frames 36 --out data/dress
+    fite synth --outfit tight --shape height=0.7,weight=0.2 --motions lunge,kick --out data/tall
     fite synth preview data/dress --frames 0,30,60 --out dress.png
     fite synth stats data/dress --json
 
-Generation and preview import ``bpy`` (lazily, through :mod:`fite_blender.headless.synth`);
-``stats`` needs only ``fite_core`` (:func:`fite_core.data.synthetic.subject_stats`).
+``--shape`` shapes the open body (``fite body info`` lists the parameters and their ranges):
+the garment is made around the shaped body, which every frame shows, and ``subject.toml``
+records the shape. Generation and preview import ``bpy`` (lazily, through
+:mod:`fite_blender.headless.synth`); ``stats`` needs only ``fite_core``
+(:func:`fite_core.data.synthetic.subject_stats`).
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from fite_core.cli.body import SHAPE_HELP
 from fite_core.errors import FiteError
 
 
@@ -20,6 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("synth", help="simulate a synthetic clothed subject (Blender cloth)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--outfit", default="dress", help="dress, skirt, shirt or tight")
+    p.add_argument("--shape", default=None,
+                   help=f"{SHAPE_HELP}; the subject is made on the shaped open body")
     p.add_argument("--motions", default="walk,run,squat,twist",
                    help="comma-separated built-in motions")
     p.add_argument("--motion-file", default="", help="an AMASS/FITE motion file (one more motion)")
@@ -60,15 +67,28 @@ def _names(text: str) -> tuple[str, ...]:
     return tuple(n.strip() for n in text.split(",") if n.strip())
 
 
+def _shape(text: str | None) -> dict[str, float]:
+    """``--shape`` text as ``SynthConfig.shape``: every parameter of the open body's shape
+    space (those not named keep their default), checked; errors name ``--shape``."""
+    if text is None:
+        return {}
+    from fite_core.body.files import load_body
+    from fite_core.cli.body import shaped_body
+
+    body = shaped_body(load_body("open"), text, "--shape")
+    return {n: float(v) for n, v in zip(body.shape_space.names, body.shape_values, strict=True)}
+
+
 def _generate(args: argparse.Namespace) -> int:
     if not args.out:
         raise FiteError("no output folder", field="--out", expected="a subject folder")
+    shape = _shape(args.shape)  # checked before Blender starts
     from fite_blender.headless.synth import generate_subject
     from fite_core.cli.output import print_json
     from fite_core.data.synthetic import synth_config
     from fite_core.progress import progress
 
-    kw = dict(motions=_names(args.motions), motion_file=args.motion_file,
+    kw = dict(shape=shape, motions=_names(args.motions), motion_file=args.motion_file,
               frames=args.frames, fps=args.fps, points=args.points, seed=args.seed,
               resolution=args.resolution, holdout_motions=_names(args.holdout_motions),
               interp_every=args.interp_every, quality=args.quality,
@@ -88,7 +108,8 @@ def _generate(args: argparse.Namespace) -> int:
         return progress(it, desc, total=total, quiet=args.quiet)
 
     timing = generate_subject(args.out, cfg, progress=bar)
-    print_json({"subject": str(args.out), **timing})
+    print_json({"subject": str(args.out), **({"shape": cfg.shape} if cfg.shape else {}),
+                **timing})
     return 0
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from fite_core.body.model import NUM_JOINTS, SMPL_JOINT_NAMES, SMPL_PARENTS, BodyModel
+from fite_core.body.shape import ShapeSpace
 from fite_core.errors import FiteError
 from fite_core.fileio import load_npz, require_array
 
@@ -57,13 +58,14 @@ def body_from_arrays(data: dict, path: str | Path) -> BodyModel:
     faces = require_array(data, "f", path, (None, 3), dtype_kind="iu")
     weights = require_array(data, "weights", path, (v, NUM_JOINTS))
     regressor = None
-    if "joints" in data:
-        joints = require_array(data, "joints", path, (NUM_JOINTS, 3))
-    elif "J_regressor" in data:
+    if "J_regressor" in data:
         regressor = np.asarray(data["J_regressor"], dtype=np.float32)
         if regressor.shape != (NUM_JOINTS, v):
             raise FiteError("wrong shape", path=path, field="J_regressor",
                             expected=f"[{NUM_JOINTS},{v}]", found=str(list(regressor.shape)))
+    if "joints" in data:
+        joints = require_array(data, "joints", path, (NUM_JOINTS, 3))
+    elif regressor is not None:
         joints = regressor @ verts
     else:
         raise FiteError("missing key", path=path, field="J_regressor",
@@ -80,17 +82,42 @@ def body_from_arrays(data: dict, path: str | Path) -> BodyModel:
     if list(parents) != list(SMPL_PARENTS):
         raise FiteError("kinematic tree is not SMPL's", path=path, field="parents",
                         expected=str(list(SMPL_PARENTS)), found=str(list(parents)))
-    shapedirs = posedirs = None
-    if "shapedirs" in data:
-        shapedirs = require_array(data, "shapedirs", path, (v, 3, None)).astype(np.float32)
+    space, shape = shape_space_from_arrays(data, path, v, regressor)
+    posedirs = None
     if "posedirs" in data:
         posedirs = require_array(data, "posedirs", path, (v, 3, 207)).astype(np.float32)
     names = SMPL_JOINT_NAMES
     if "joint_names" in data:
         names = tuple(str(n) for n in np.asarray(data["joint_names"]).tolist())
     name = str(np.asarray(data["name"])) if "name" in data else Path(path).stem
-    return BodyModel(verts, faces, weights, joints, parents, names, name, shapedirs, posedirs,
-                     regressor)
+    return BodyModel(verts, faces, weights, joints, parents, names, name, space, posedirs,
+                     shape)
+
+
+def shape_space_from_arrays(data: dict, path: str | Path, v: int, regressor: np.ndarray | None
+                            ) -> tuple[ShapeSpace | None, np.ndarray | None]:
+    """The shape space of a body file (``shapedirs`` + ``J_regressor``, named by
+    ``shape_names``/``shape_default``/``shape_range``/``shape_basis`` when the file is the
+    project's own, SMPL betas otherwise) and the file's shape values (key ``shape``)."""
+    if "shapedirs" not in data:
+        return None, None
+    dirs = require_array(data, "shapedirs", path, (v, 3, None)).astype(np.float32)
+    if regressor is None:
+        raise FiteError("shape blend shapes without a joint regressor", path=path,
+                        field="J_regressor", expected="[24,V] beside 'shapedirs'",
+                        found=f"keys {sorted(data)}")
+    if "shape_names" not in data:
+        return ShapeSpace.smpl(dirs, regressor), None
+    try:
+        space = ShapeSpace(tuple(np.asarray(data["shape_names"]).tolist()),
+                           np.asarray(data.get("shape_default")),
+                           np.asarray(data.get("shape_range")), str(np.asarray(data.get(
+                               "shape_basis", "phenotype"))), dirs, regressor)
+        shape = space.check(data["shape"], "shape") if "shape" in data else None
+    except FiteError as exc:
+        raise FiteError(exc.message, path=path, field=exc.field, expected=exc.expected,
+                        found=exc.found) from exc
+    return space, shape
 
 
 

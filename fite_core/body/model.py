@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
+from fite_core.body.shape import ShapeSpace
 from fite_core.errors import FiteError
 
 SMPL_JOINT_NAMES: tuple[str, ...] = (
@@ -41,10 +43,10 @@ class BodyModel:
         parents: kinematic parents ``[24]`` int64 (root has -1).
         joint_names: 24 names in SMPL order.
         name: short identifier (``open``, ``smpl_neutral``...).
-        shapedirs: optional shape blend shapes ``[V, 3, S]``.
+        shape_space: optional named shape parameters and their blend shapes
+            (:class:`~fite_core.body.shape.ShapeSpace`).
         posedirs: optional pose correctives ``[V, 3, 207]`` (SMPL layout).
-        joint_regressor: optional dense regressor ``[24, V]`` (joints from shaped vertices).
-        betas: the shape coefficients already applied to ``vertices`` ``[S]`` (or None).
+        shape: the shape values ``[S]`` of ``vertices`` (None: the space's default).
     """
 
     vertices: np.ndarray
@@ -54,10 +56,9 @@ class BodyModel:
     parents: np.ndarray
     joint_names: tuple[str, ...] = SMPL_JOINT_NAMES
     name: str = "body"
-    shapedirs: np.ndarray | None = None
+    shape_space: ShapeSpace | None = None
     posedirs: np.ndarray | None = None
-    joint_regressor: np.ndarray | None = None
-    betas: np.ndarray | None = None
+    shape: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float32)
@@ -103,17 +104,62 @@ class BodyModel:
             h.update(np.ascontiguousarray(a).tobytes())
         return h.hexdigest()[:16]
 
-    def with_betas(self, betas: np.ndarray) -> BodyModel:
-        """A copy with shape coefficients applied (needs ``shapedirs`` and ``joint_regressor``)."""
-        betas = np.asarray(betas, dtype=np.float32).reshape(-1)
-        if self.shapedirs is None or self.joint_regressor is None:
-            if np.abs(betas).max(initial=0.0) == 0.0:
+    @property
+    def shape_values(self) -> np.ndarray:
+        """The shape values ``[S]`` of this body's vertices (``[0]``-sized without a space)."""
+        if self.shape_space is None:
+            return np.zeros(0)
+        return self.shape_space.default if self.shape is None else self.shape
+
+    def shape_dict(self) -> dict[str, float]:
+        """``{name: value}`` of this body's shape (empty without a shape space)."""
+        names = () if self.shape_space is None else self.shape_space.names
+        return {n: round(float(v), 6) for n, v in zip(names, self.shape_values, strict=True)}
+
+    def shaped(self, values: np.ndarray | list[float] | Mapping[str, float],
+               field: str = "shape") -> BodyModel:
+        """A copy of this body with shape ``values [S]`` or ``{name: value}`` (checked against
+        the space's names and bounds, errors name ``field``); joints follow through the
+        space's regressor."""
+        space = self.shape_space
+        if space is None:
+            if isinstance(values, Mapping):
+                values = list(values.values())
+            if np.abs(np.asarray(values, dtype=np.float64)).max(initial=0.0) == 0.0:
                 return self
-            raise FiteError("this body has no shape blend shapes", path=self.name, field="betas")
-        n = min(betas.shape[0], self.shapedirs.shape[2])
-        verts = self.vertices + np.einsum("vcs,s->vc", self.shapedirs[:, :, :n], betas[:n])
-        joints = self.joint_regressor @ verts
-        return dataclasses.replace(self, vertices=verts, joints=joints, betas=betas[:n].copy())
+            raise FiteError("this body has no shape space", path=self.name, field=field)
+        if isinstance(values, Mapping):
+            new = space.from_names(values, field)
+        else:
+            new = space.check(values, field)
+        delta = space.offsets(new) - space.offsets(self.shape_values)  # [V, 3]
+        verts = self.vertices.astype(np.float64) + delta
+        joints = self.joints.astype(np.float64) + space.regressor.astype(np.float64) @ delta
+        return dataclasses.replace(self, vertices=verts, joints=joints, shape=new)
+
+    def scaled(self, factor: float, field: str = "scale") -> BodyModel:
+        """A copy uniformly scaled about the origin (the floor stays at y = 0); its shape
+        space's blend shapes scale along, so :meth:`shaped` keeps working."""
+        factor = float(factor)
+        if not 0.25 <= factor <= 4.0:
+            raise FiteError("bad scale", path=self.name, field=field, expected="0.25..4",
+                            found=f"{factor:g}")
+        if factor == 1.0:
+            return self
+        space = self.shape_space
+        if space is not None:
+            space = dataclasses.replace(space, dirs=space.dirs * factor)
+        return dataclasses.replace(self, vertices=self.vertices * factor,
+                                   joints=self.joints * factor, shape_space=space,
+                                   posedirs=None if self.posedirs is None
+                                   else self.posedirs * factor)
+
+    def with_smpl_betas(self, betas: np.ndarray | None) -> BodyModel:
+        """This body shaped by a motion file's SMPL ``betas`` when its shape space is SMPL's
+        betas; otherwise unchanged (an AMASS file's betas describe an SMPL body)."""
+        if betas is None or self.shape_space is None or self.shape_space.basis != "betas":
+            return self
+        return self.shaped(betas, field="betas")
 
     def save_npz(self, path: str | Path) -> None:
         """Write the body as an ``.npz`` of plain arrays (the format :func:`load_body` reads)."""
@@ -124,8 +170,12 @@ class BodyModel:
             "joints": self.joints, "parents": self.parents,
             "joint_names": np.array(self.joint_names), "name": np.array(self.name),
         }
-        for key, val in (("shapedirs", self.shapedirs), ("posedirs", self.posedirs),
-                         ("J_regressor", self.joint_regressor)):
-            if val is not None:
-                arrays[key] = val
+        if self.posedirs is not None:
+            arrays["posedirs"] = self.posedirs
+        space = self.shape_space
+        if space is not None:
+            arrays.update(shapedirs=space.dirs, J_regressor=space.regressor,
+                          shape_names=np.array(space.names), shape_basis=np.array(space.basis),
+                          shape_range=space.bounds, shape_default=space.default,
+                          shape=self.shape_values)
         save_npz_atomic(path, **arrays)

@@ -17,7 +17,7 @@ from fite_core.errors import FiteError
 
 # Command groups, in the order ``fite --help`` lists them.
 COMMAND_MODULES: tuple[str, ...] = (
-    "body", "motion", "skinning", "data", "template", "avatar", "animate", "evaluate",
+    "body", "motion", "skinning", "data", "scan", "template", "avatar", "animate", "evaluate",
     "bench",
 )
 

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fite_core.cli.output import print_info, print_json
 from fite_core.progress import progress
+
+if TYPE_CHECKING:
+    from fite_core.body.model import BodyModel
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,11 +21,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     body_sub.required = True
     info = body_sub.add_parser("info", help="joints, vertices, faces, height, weight sanity")
     info.add_argument("--body", default="open", help="'open' or a body .npz / SMPL .pkl")
+    info.add_argument("--shape", default=None, help=SHAPE_HELP)
     info.add_argument("--json", action="store_true", help="one JSON object on stdout")
     info.set_defaults(func=body_info)
 
     pose = sub.add_parser("pose", help="pose a body through a motion, one PLY per frame")
     pose.add_argument("--body", default="open", help="'open' or a body .npz / SMPL .pkl")
+    pose.add_argument("--shape", default=None, help=SHAPE_HELP)
     pose.add_argument("--motion", required=True,
                       help="AMASS .npz, folder of frame .npz, or a built-in name")
     pose.add_argument("--frames", type=int, default=None,
@@ -36,6 +42,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     pose.set_defaults(func=pose_cmd)
 
 
+SHAPE_HELP = ("the body's shape: every value in order ('0.5,0.5,...') or some by name "
+              "('height=0.7,weight=0.6'); `fite body info` lists the names and ranges")
+
+
+def shaped_body(body: BodyModel, shape: str | dict | None, field: str = "--shape"
+                ) -> BodyModel:
+    """``body`` with ``shape`` (``--shape`` text or ``{name: value}``) applied; unchanged
+    when ``shape`` is None."""
+    from fite_core.errors import FiteError
+
+    if shape is None:
+        return body
+    if body.shape_space is None:
+        raise FiteError("this body has no shape parameters", path=body.name, field=field)
+    if isinstance(shape, dict):
+        return body.shaped(shape, field)
+    return body.shaped(body.shape_space.parse(shape, field), field)
+
+
 def body_summary(body: object) -> dict:
     """The facts ``fite body info`` prints for a :class:`~fite_core.body.model.BodyModel`."""
     b = body  # typed loosely to keep the import lazy
@@ -43,15 +68,16 @@ def body_summary(body: object) -> dict:
         "name": b.name, "joints": int(b.joints.shape[0]), "vertices": b.num_vertices,
         "faces": int(b.faces.shape[0]), "height": round(b.height(), 6),
         "max_weight_row_error": b.weight_row_error(), "fingerprint": b.fingerprint(),
-        "shape_blend_shapes": 0 if b.shapedirs is None else int(b.shapedirs.shape[2]),
-        "pose_correctives": b.posedirs is not None,
+        "shape_blend_shapes": 0, "shape_names": [], "shape_default": [], "shape_range": [],
+        **({} if b.shape_space is None else b.shape_space.describe()),
+        "shape": b.shape_dict(), "pose_correctives": b.posedirs is not None,
     }
 
 
 def body_info(args: argparse.Namespace) -> int:
     from fite_core.body.files import load_body
 
-    print_info(body_summary(load_body(args.body)), args.json)
+    print_info(body_summary(shaped_body(load_body(args.body), args.shape)), args.json)
     return 0
 
 
@@ -70,10 +96,9 @@ def pose_cmd(args: argparse.Namespace) -> int:
     if args.batch < 1:
         raise FiteError("bad batch size", field="--batch", expected=">= 1",
                         found=str(args.batch))
-    body = load_body(args.body)
+    body = shaped_body(load_body(args.body), args.shape)
     seq = load_motion(args.motion, fps=args.fps, frames=args.frames, seed=args.seed)
-    if seq.betas is not None and body.shapedirs is not None:
-        body = body.with_betas(seq.betas)
+    body = body.with_smpl_betas(seq.betas)
     seq = seq.retarget(body.joints[0])
     if args.fps is not None and abs(seq.fps - args.fps) > 1e-9:
         seq = seq.resample(args.fps)
@@ -93,6 +118,7 @@ def pose_cmd(args: argparse.Namespace) -> int:
             write_ply(path, verts[k % args.batch], body.faces)
             files.append(path)
     summary = {"frames": seq.num_frames, "fps": seq.fps, "body": body.name,
+               "shape": body.shape_dict(), "height": round(body.height(), 4),
                "vertices": body.num_vertices, "out": str(out),
                "first": str(files[0]), "last": str(files[-1]),
                "transl_range": np.round(seq.transl.max(0) - seq.transl.min(0), 4).tolist()}

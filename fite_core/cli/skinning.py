@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from fite_core.cli.body import SHAPE_HELP
 from fite_core.cli.output import print_json
 from fite_core.errors import FiteError
 
@@ -23,6 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "lambda_reg 1) on a regular grid around the canonical body and write "
                     "FIELD.npz plus FIELD.toml (how it was made).")
     build.add_argument("--body", default="open", help="'open' or a body file (.npz/.pkl)")
+    build.add_argument("--shape", default=None, help=SHAPE_HELP)
     build.add_argument("--res", type=int, default=DEFAULT_RESOLUTION,
                        help=f"grid nodes per axis (default {DEFAULT_RESOLUTION})")
     build.add_argument("--float16", action="store_true", help="store the grid as float16")
@@ -41,6 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     check.add_argument("field", type=Path, help="FIELD.npz")
     check.add_argument("--body", default=None,
                        help="the body (default: the one recorded in the field)")
+    check.add_argument("--shape", default=None,
+                       help="the body's shape (default: the one recorded in the field)")
     check.add_argument("--json", action="store_true", help="print one JSON object")
     check.set_defaults(func=_check)
 
@@ -57,9 +61,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _build(args: argparse.Namespace) -> int:
     from fite_core.body.files import load_body
+    from fite_core.cli.body import shaped_body
     from fite_core.skinning.diffused import DiffusedFieldConfig, build_diffused_field
 
-    body = load_body(args.body)
+    body = shaped_body(load_body(args.body), args.shape)
     cfg = DiffusedFieldConfig(resolution=args.res,
                               storage="float16" if args.float16 else "float32")
     if args.max_iter is not None:
@@ -82,6 +87,8 @@ def _build(args: argparse.Namespace) -> int:
 
 def _check(args: argparse.Namespace) -> int:
     from fite_core.body.files import load_body
+    from fite_core.cli.body import shaped_body
+    from fite_core.skinning.deformer import refuse_other_body
     from fite_core.skinning.diffused import SkinningField, check_field
 
     field = SkinningField.load(args.field)
@@ -90,10 +97,9 @@ def _check(args: argparse.Namespace) -> int:
         raise FiteError("the field does not record its body; pass --body", path=args.field,
                         field="body_spec")
     body = load_body(spec)
-    if body.fingerprint() != field.body_id:
-        raise FiteError("the skinning field was built for another body", path=args.field,
-                        field="body_id", expected=f"{body.fingerprint()} ({spec})",
-                        found=field.body_id)
+    shape = args.shape if args.shape is not None else field.meta.get("body_shape") or None
+    body = shaped_body(body, shape)
+    refuse_other_body(body, field.body_id, field.meta.get("body_shape", {}), args.field)
     result = check_field(field, body)
     if args.json:
         print_json(result)

@@ -87,6 +87,17 @@ def outer_surface_samples(
 
 
 
+def outer_faces(v: np.ndarray, f: np.ndarray, offset: float = HIDDEN_OFFSET) -> np.ndarray:
+    """``[F]`` bool: the faces of a (possibly layered) mesh on its outer surface, tested at
+    each face's centroid like :func:`outer_surface_samples` tests its samples; what a scanner
+    would see of a body in a garment (the body under the garment is dropped)."""
+    v = np.asarray(v, dtype=np.float64)
+    f = np.asarray(f, dtype=np.int64)
+    centroid = v[f].mean(1)
+    w = winding_numbers(v, f, centroid + offset * face_normals(v, f).astype(np.float64))
+    return np.abs(w) < 0.5
+
+
 # ---------------------------------------------------------------------------- occupancy
 
 

@@ -2,7 +2,7 @@
 
 A subject is a folder::
 
-    <subject>/subject.toml          SubjectInfo: which body, betas, outfit, fps, notes
+    <subject>/subject.toml          SubjectInfo: which body, its shape, outfit, fps, notes
     <subject>/train/*.npz           one file per frame
     <subject>/test/*.npz
 
@@ -85,12 +85,17 @@ class SubjectInfo:
     """What ``subject.toml`` says about a subject.
 
     ``body`` is ``"open"`` (the shipped body) or a body file (SMPL ``.pkl``/``.npz`` or a body
-    ``.npz``), relative to the subject folder unless absolute; ``betas`` are applied to it.
+    ``.npz``), relative to the subject folder unless absolute. ``shape`` is a table of the
+    body's shape parameters (``{name: value}``: the open body's phenotype such as ``height``,
+    or SMPL's ``beta0``...; :mod:`fite_core.body.shape`), the others keep their default;
+    ``scale`` then scales the shaped body uniformly (a fitted scan outside the shape space's
+    heights).
     """
 
     name: str
     body: str = "open"
-    betas: tuple = ()
+    shape: dict = dataclasses.field(default_factory=dict)
+    scale: float = 1.0
     outfit: str = ""
     fps: float = 30.0
     notes: str = ""
@@ -99,7 +104,7 @@ class SubjectInfo:
 
 def write_subject_info(root: str | Path, info: SubjectInfo) -> None:
     """Write ``root/subject.toml`` atomically."""
-    info = dataclasses.replace(info, betas=tuple(float(b) for b in info.betas))
+    info = dataclasses.replace(info, shape={str(k): float(v) for k, v in info.shape.items()})
     save_config(info, Path(root) / SUBJECT_FILE)
 
 
@@ -111,11 +116,15 @@ def read_subject_info(root: str | Path) -> SubjectInfo:
         raise FiteError("missing key", path=path, field="name", expected="a subject name",
                         found=f"keys {sorted(data)}")
     info = config_from_dict(SubjectInfo, data, path)
+    if not isinstance(info.shape, dict):
+        raise FiteError("wrong type", path=path, field="shape",
+                        expected="a [shape] table of name = value", found=repr(info.shape))
     try:
-        info.betas = tuple(float(b) for b in info.betas)
+        info.shape = {str(k): float(v) for k, v in info.shape.items()}
         info.fps = float(info.fps)
+        info.scale = float(info.scale)
     except (TypeError, ValueError) as exc:
-        raise FiteError("wrong type", path=path, field="betas/fps", expected="numbers",
+        raise FiteError("wrong type", path=path, field="shape/fps", expected="numbers",
                         found=str(exc)) from exc
     if not info.fps > 0:
         raise FiteError("wrong value", path=path, field="fps", expected="> 0",
@@ -239,10 +248,14 @@ class Subject:
         return p if p.is_absolute() else self.root / p
 
     def load_body(self) -> BodyModel:
-        """The subject's minimal body, with ``betas`` applied when given."""
+        """The subject's minimal body, with its ``shape`` and ``scale`` applied."""
         body = load_body(self.body_path())
-        if len(self.info.betas):
-            body = body.with_betas(np.asarray(self.info.betas, dtype=np.float32))
+        if self.info.shape or self.info.scale != 1.0:
+            try:
+                body = body.shaped(self.info.shape).scaled(self.info.scale)
+            except FiteError as exc:
+                raise FiteError(exc.message, path=self.root / SUBJECT_FILE, field=exc.field,
+                                expected=exc.expected, found=exc.found) from exc
         return body
 
     def frame_paths(self, split: str) -> list[Path]:

@@ -1,7 +1,8 @@
 """Synthetic subjects: how they are made and how physical they came out (no Blender).
 
-A synthetic subject is the open body in a procedural garment (:mod:`fite_core.data.garments`)
-simulated by Blender's cloth solver (``fite_blender.headless.synth``, which imports this
+A synthetic subject is the open body (shaped by :attr:`SynthConfig.shape`, :func:`synth_body`)
+in a procedural garment (:mod:`fite_core.data.garments`) made around that body and simulated
+by Blender's cloth solver (``fite_blender.headless.synth``, which imports this
 module for everything that needs no ``bpy``). Besides the subject format
 (:mod:`fite_core.data.subject`) its folder holds:
 
@@ -26,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fite_core.body.files import load_body
 from fite_core.body.lbs import canonical_pose, joint_transforms, relative_transforms, skin_points
 from fite_core.body.model import BodyModel
 from fite_core.data.garments import Garment
@@ -55,6 +57,10 @@ class SynthConfig:
 
     Attributes:
         outfit: a :data:`fite_core.data.garments.OUTFITS` name.
+        shape: the body's shape parameters ``{name: value}`` (the open body's phenotype,
+            ``fite body info``; the others keep their default); empty: the body as it is.
+            The garment, the simulation and every frame use the shaped body, and
+            ``subject.toml`` records its full shape (:func:`subject_shape`).
         motions: built-in motion names (:data:`fite_core.motion.builtin.BUILTIN_MOTIONS`).
         motion_file: an extra AMASS/FITE motion file ("" for none), one more motion.
         frames: frames per motion after the warm-up (a motion file is cut to this).
@@ -81,6 +87,7 @@ class SynthConfig:
     """
 
     outfit: str = "dress"
+    shape: dict = dataclasses.field(default_factory=dict)
     motions: tuple = ("walk", "run", "squat", "twist")
     motion_file: str = ""
     frames: int = 36
@@ -119,6 +126,32 @@ def synth_config(outfit: str = "dress", **overrides: object) -> SynthConfig:
     """A :class:`SynthConfig` for ``outfit`` with its :func:`outfit_defaults`, then
     ``overrides`` (field names of :class:`SynthConfig`)."""
     return SynthConfig(**{"outfit": outfit, **outfit_defaults(outfit), **overrides})
+
+
+# ------------------------------------------------------------------ body
+
+
+def synth_body(cfg: SynthConfig, body: BodyModel | None = None) -> BodyModel:
+    """The body a synthetic subject is made on: ``body`` (default the open body) with
+    ``cfg.shape`` applied, checked against the body's shape space (unknown names and values
+    outside their range are errors naming ``shape.<name>``)."""
+    if body is None:
+        body = load_body("open")
+    if not cfg.shape:
+        return body
+    if body.shape_space is None:
+        raise FiteError("this body has no shape parameters", path=body.name, field="shape",
+                        expected="no shape", found=str(sorted(cfg.shape)))
+    return body.shaped(dict(cfg.shape), field="shape")
+
+
+def subject_shape(cfg: SynthConfig, body: BodyModel) -> dict[str, float]:
+    """The ``[shape]`` table of the subject's ``subject.toml``: every parameter of the shaped
+    ``body`` (:func:`synth_body`), unrounded, so that ``Subject.load_body()`` rebuilds the
+    same body (same fingerprint); empty when ``cfg.shape`` is."""
+    if not cfg.shape or body.shape_space is None:
+        return {}
+    return {n: float(v) for n, v in zip(body.shape_space.names, body.shape_values, strict=True)}
 
 
 # ------------------------------------------------------------------ motions and splits

@@ -1,4 +1,5 @@
-"""Built-in procedural motions (walk, run, arm raise, squat, twist, random) and joint limits."""
+"""Built-in procedural motions (walk, run, arm raise, squat, twist, lunge, kick, arms down,
+random) and joint limits."""
 
 from __future__ import annotations
 
@@ -16,7 +17,8 @@ from fite_core.geometry.rotations import (
 )
 from fite_core.motion.sequence import PoseSequence, smoothstep
 
-BUILTIN_MOTIONS: tuple[str, ...] = ("walk", "run", "arm_raise", "squat", "twist", "random")
+BUILTIN_MOTIONS: tuple[str, ...] = ("walk", "run", "arm_raise", "squat", "twist", "lunge", "kick",
+                                    "arms_down", "random")
 
 DEFAULT_BUILTIN_FRAMES = 120
 
@@ -171,6 +173,110 @@ def _twist(t: np.ndarray, tau: np.ndarray, rng: np.random.Generator) -> _Motion:
 
 
 
+# The open body's leg segments (m): hip to knee, knee to ankle (rest hip, knee and ankle
+# joints 0.878, 0.457, 0.078 m high); the held poses below keep a foot on the ground with them.
+_THIGH, _SHANK = 0.42, 0.38
+
+
+
+def _ease_seconds(t: np.ndarray) -> float:
+    """How long a motion eases in from the canonical pose: a second, at most a third of the
+    sequence (:func:`procedural_motion`)."""
+    return min(1.0, float(t[-1]) / 3.0)
+
+
+
+def _ease_in(t: np.ndarray) -> np.ndarray:
+    """The ease-in ``s [T]`` from 0 (the canonical pose) to 1 (the motion) of
+    :func:`procedural_motion`."""
+    ramp = _ease_seconds(t)
+    return smoothstep(t / ramp) if ramp > 0 else np.zeros_like(t)
+
+
+
+def _sway(t: np.ndarray, period: float, phase: float = 0.0) -> np.ndarray:
+    """A slow sine ``[T]`` of unit amplitude (the small sway of a held pose)."""
+    return np.sin(2 * np.pi * t / period + phase)
+
+
+
+def _lunge(t: np.ndarray, tau: np.ndarray, rng: np.random.Generator) -> _Motion:
+    """Left leg forward (hip flexed 80 degrees, knee 90: thigh about level, shin upright),
+    right leg back (hip extended 25 degrees, knee 67, on its toes), torso upright, arms at
+    the sides; the pelvis drops so the front foot stays on the ground and moves forward so the
+    back foot stays near where it started. Held with a small sway of the torso and arms."""
+    p = np.zeros((len(t), 24, 3))
+    a, b = _sway(t, 2.4), _sway(t, 3.1, 1.0)
+    front_hip, front_knee = math.radians(80.0), math.radians(90.0)
+    back_hip, back_knee = math.radians(25.0), math.radians(67.0)
+    p[:, 1, 0], p[:, 1, 2] = -front_hip, 0.05
+    p[:, 4, 0] = front_knee
+    p[:, 7, 0] = front_hip - front_knee        # front foot flat
+    p[:, 2, 0], p[:, 2, 2] = back_hip, -0.05
+    p[:, 5, 0] = back_knee
+    p[:, 8, 0], p[:, 11, 0] = -0.3, -0.3       # back foot on its toes
+    p[:, 3, 0] = 0.03 + 0.02 * a               # torso upright, breathing
+    p[:, 6, 1] = 0.05 * b
+    p[:, 12, 0] = -0.03 * a
+    _arms(p, np.full(len(t), 1.25), 0.06 * b, 0.35 + 0.05 * a)
+    # the translation follows the eased legs (procedural_motion scales it by the ease s):
+    # the front foot stays on the ground, the back foot near where it started
+    s = _ease_in(t)
+    reach = _THIGH * np.cos(s * front_hip) + _SHANK * np.cos(s * (front_hip - front_knee))
+    back = _THIGH * np.sin(s * back_hip) + _SHANK * np.sin(s * (back_hip + back_knee))
+    inv = np.where(s > 1e-6, 1.0 / np.maximum(s, 1e-6), 0.0)
+    tr = np.stack([0 * t, (reach - _THIGH - _SHANK) * inv, back * inv], -1)
+    return p, tr, None
+
+
+
+def _kick(t: np.ndarray, tau: np.ndarray, rng: np.random.Generator) -> _Motion:
+    """A right front kick: the thigh comes up with the knee bent (chamber, hip 75 degrees,
+    knee 100) while the motion eases in, then the knee extends (hip 83, knee 11, toes
+    pointed) and the kick is held, the standing knee soft, the torso leaning back a little,
+    the arms out to the sides and forward for balance, with a small sway."""
+    p = np.zeros((len(t), 24, 3))
+    ease = _ease_seconds(t)
+    k = smoothstep((t - ease) / (0.6 * ease)) if ease > 0 else np.zeros_like(t)
+    a, b = _sway(t, 1.9), _sway(t, 2.7, 0.5)
+    hip = math.radians(75.0) + math.radians(8.0) * k + 0.04 * a * k
+    knee = math.radians(100.0) - math.radians(89.0) * k + 0.05 * a * k
+    p[:, 2, 0], p[:, 2, 2] = -hip, -0.05
+    p[:, 5, 0] = knee
+    p[:, 8, 0] = 0.35                          # toes pointed
+    p[:, 1, 0], p[:, 1, 2] = -0.06, 0.05       # standing leg, knee soft, foot flat
+    p[:, 4, 0] = 0.12
+    p[:, 7, 0] = -0.06
+    p[:, 3, 0], p[:, 6, 0] = -0.1 - 0.02 * a, -0.05
+    p[:, 9, 1] = 0.04 * b
+    p[:, 12, 0] = 0.08                         # eyes on the target
+    for j, side in ((16, 1.0), (17, -1.0)):    # arms out, a little forward
+        fwd = 0.35 + 0.05 * b * side
+        q = quat_mul(_qy(-side * fwd), _qz(-side * (0.35 + 0.04 * a)))
+        p[:, j] = quat_to_axis_angle(q)
+    p[:, 18, 1], p[:, 19, 1] = -0.4, 0.4
+    drop = (_THIGH + _SHANK) * (1 - math.cos(0.06))
+    tr = np.stack([0 * t, np.full(len(t), -drop), 0 * t], -1)
+    return p, tr, None
+
+
+
+def _arms_down(t: np.ndarray, tau: np.ndarray, rng: np.random.Generator) -> _Motion:
+    """Standing with the arms hanging at the sides, 77 degrees down from the T-pose, elbows
+    bent a little (9 degrees more than the open body's rest arm), the legs closer together
+    than in the canonical pose; held with a small
+    sway (weight shift, torso, arms)."""
+    p = np.zeros((len(t), 24, 3))
+    a, b = _sway(t, 2.6), _sway(t, 3.3, 0.7)
+    p[:, 1, 2], p[:, 2, 2] = 0.06 + 0.015 * a, -0.06 + 0.015 * a   # weight shift
+    p[:, 0, 2] = -0.015 * a
+    p[:, 3, 1], p[:, 9, 1] = 0.03 * b, 0.02 * b
+    p[:, 12, 0], p[:, 15, 1] = 0.03 * a, 0.05 * b
+    _arms(p, np.full(len(t), math.radians(77.0)), 0.05 * b, 0.15 + 0.03 * a)
+    return p, np.zeros((len(t), 3)), None
+
+
+
 def _random(t: np.ndarray, tau: np.ndarray, rng: np.random.Generator) -> _Motion:
     """Smooth random trajectories: keys every ~0.8 s uniform in 55% of each joint's range,
     joined by monotone cubic (PCHIP) interpolation, which never leaves the keys' range."""
@@ -190,7 +296,8 @@ def _random(t: np.ndarray, tau: np.ndarray, rng: np.random.Generator) -> _Motion
 
 
 _MOTIONS = MappingProxyType({"walk": _walk, "run": _run, "arm_raise": _arm_raise,
-                             "squat": _squat, "twist": _twist, "random": _random})
+                             "squat": _squat, "twist": _twist, "lunge": _lunge,
+                             "kick": _kick, "arms_down": _arms_down, "random": _random})
 
 
 
@@ -198,10 +305,14 @@ def procedural_motion(name: str, frames: int, fps: float = 30.0, seed: int = 0) 
     """A built-in motion, Y-up, facing +Z.
 
     ``walk`` (1.1 s gait cycle, 1.2 m/s), ``run`` (0.72 s, 3 m/s), ``arm_raise`` (arms up and
-    down, 3 s), ``squat`` (3.2 s), ``twist`` (torso twist, 2.5 s), ``random`` (smooth random
-    joint trajectories inside :func:`joint_limits`, seeded). Frame 0 is exactly FITE's
-    canonical pose at the origin; the motion eases in over the first second (at most a third
-    of the sequence), so a cloth simulation dressed in the canonical pose starts at rest.
+    down, 3 s), ``squat`` (3.2 s), ``twist`` (torso twist, 2.5 s), ``lunge`` (left leg
+    forward, knee at 90 degrees, right leg back), ``kick`` (a right front kick: chamber, then
+    the knee extends), ``arms_down`` (standing, arms hanging 77 degrees below the T-pose),
+    ``random`` (smooth random joint trajectories inside :func:`joint_limits`, seeded). Frame 0
+    is exactly FITE's canonical pose at the origin; the motion eases in over the first second
+    (at most a third of the sequence), so a cloth simulation dressed in the canonical pose
+    starts at rest. The lunge, kick and arms-down ease into their pose that way and then hold
+    it with a small sway (the kick's knee extends over the next 0.6 of the ease).
     """
     if name not in _MOTIONS:
         raise FiteError("unknown built-in motion", field="name",
@@ -215,8 +326,8 @@ def procedural_motion(name: str, frames: int, fps: float = 30.0, seed: int = 0) 
     frames = int(frames)
     t = np.arange(frames, dtype=np.float64) / fps
     rng = np.random.default_rng(seed)
-    ramp = min(1.0, t[-1] / 3.0)
-    s = smoothstep(t / ramp) if ramp > 0 else np.zeros_like(t)
+    ramp = _ease_seconds(t)
+    s = _ease_in(t)
     # eased time: the integral of the ease-in s, so forward progression accelerates smoothly
     x = np.clip(t / ramp, 0.0, 1.0) if ramp > 0 else np.zeros_like(t)
     tau = ramp * (x**3 - x**4 / 2) + np.maximum(t - ramp, 0.0)

@@ -154,7 +154,7 @@ def _subject_fps(folder: Path) -> float | None:
 
 def frames_pelvis(folder: Path) -> np.ndarray:
     """The rest pelvis ``[3]`` of the body a folder of frames was made for: its subject's
-    body (``subject.toml`` beside or above, with its betas) when there is one and it loads,
+    body (``subject.toml`` beside or above, with its shape) when there is one and it loads,
     else SMPL's (FITE, POP and CAPE frames are fitted to SMPL)."""
     from fite_core.body.files import load_body
 
@@ -168,10 +168,9 @@ def frames_pelvis(folder: Path) -> np.ndarray:
         spec = str(path if path.is_absolute() else cand.parent / path)
     try:
         body = load_body(spec)
-        betas = info.get("betas") or []
-        if len(betas):
-            body = body.with_betas(np.asarray(betas, dtype=np.float32))
-    except FiteError:
+        body = body.shaped(dict(info.get("shape") or {}), field="shape").scaled(
+            float(info.get("scale", 1.0)))
+    except (FiteError, TypeError, ValueError):
         return np.array(SMPL_REST_PELVIS)
     return body.joints[0].astype(np.float64)
 

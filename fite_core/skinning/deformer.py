@@ -71,9 +71,21 @@ def deform_jacobian(field: Any, x: torch.Tensor, tfs: torch.Tensor) -> torch.Ten
 def check_field_body(field: Any, body: BodyModel, where: str | Path) -> None:
     """A :class:`FiteError` when ``field`` was built for another body than ``body``."""
     fid = getattr(field, "body_id", "")
-    if fid and fid != body.fingerprint():
-        raise FiteError("the skinning field was built for another body", path=where,
-                        field="body_id", expected=body.fingerprint(), found=fid)
+    if fid:
+        shape = getattr(field, "meta", {}).get("body_shape", {})
+        refuse_other_body(body, fid, shape, where)
+
+
+def refuse_other_body(body: BodyModel, body_id: str, shape: dict[str, float],
+                      path: str | Path | None = None) -> None:
+    """Raise unless ``body_id`` (a field's recorded :meth:`BodyModel.fingerprint`) is
+    ``body``'s; the message gives both bodies' shapes (a field is solved per shape)."""
+    if body.fingerprint() == body_id:
+        return
+    raise FiteError("the skinning field was built for another body (or another shape of it)",
+                    path=path, field="body_id",
+                    expected=f"{body.fingerprint()} ({body.name}, shape {body.shape_dict()})",
+                    found=f"{body_id} (shape {shape})")
 
 
 

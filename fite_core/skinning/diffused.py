@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import math
 import os
 import time
@@ -39,7 +40,7 @@ from fite_core.fileio import (
     toml_text,
     write_text_atomic,
 )
-from fite_core.skinning.deformer import flatten_points
+from fite_core.skinning.deformer import flatten_points, refuse_other_body
 from fite_core.skinning.nearest import NearestPointField
 from fite_core.skinning.solver import GridSpec, solve_field, surface_gradients, total_iterations
 
@@ -278,6 +279,7 @@ class SkinningField:
             lambdas=np.asarray(lambdas, np.float64),
             body_id=np.array(self.body_id), field_id=np.array(self.field_id),
             body_spec=np.array(str(self.meta.get("body_spec", ""))),
+            body_shape=np.array(json.dumps(self.meta.get("body_shape", {}))),
             storage=np.array(storage),
         )
         info = {"format": FIELD_FORMAT, "kind": self.kind, "field_id": self.field_id,
@@ -307,10 +309,9 @@ class SkinningField:
                 raise FiteError("missing key", path=path, field=key, expected="present",
                                 found=f"keys {sorted(data)}")
         body_id = str(data["body_id"])
-        if body is not None and body.fingerprint() != body_id:
-            raise FiteError("the skinning field was built for another body", path=path,
-                            field="body_id", expected=f"{body.fingerprint()} ({body.name})",
-                            found=body_id)
+        shape = json.loads(str(data["body_shape"])) if "body_shape" in data else {}
+        if body is not None:
+            refuse_other_body(body, body_id, shape, path)
         v = torch.from_numpy(values.astype(np.float32))
         if values.dtype != np.float32:
             _renormalise(v)
@@ -318,7 +319,7 @@ class SkinningField:
             raise FiteError("weights outside [0, 1]", path=path, field="values",
                             expected="values in [0, 1]",
                             found=f"[{float(v.min()):.4g}, {float(v.max()):.4g}]")
-        meta: dict[str, Any] = {"body_spec": str(data["body_spec"]),
+        meta: dict[str, Any] = {"body_spec": str(data["body_spec"]), "body_shape": shape,
                                 "storage": str(data["storage"])}
         lam = require_array(data, "lambdas", path, (3,))
         meta["config"] = {"lambda_p": float(lam[0]), "lambda_g": float(lam[1]),
@@ -390,6 +391,7 @@ def build_diffused_field(
     meta = {
         "body_spec": body_spec if body_spec is not None else body.name,
         "body_name": body.name,
+        "body_shape": body.shape_dict(),
         "config": dataclasses.asdict(config),
         "solve_seconds": round(time.perf_counter() - t0, 3),
         "solve_cpu_seconds": round(time.process_time() - c0, 3),
@@ -487,9 +489,7 @@ def check_field(field: SkinningField, body: BodyModel, band: tuple[float, float]
     ``value_max``, ``sum_err`` (largest ``|channel sum - 1|`` over the grid nodes and every
     sample queried), ``resolution``, ``probe_samples``.
     """
-    if field.body_id != body.fingerprint():
-        raise FiteError("the skinning field was built for another body", field="body_id",
-                        expected=body.fingerprint(), found=field.body_id)
+    refuse_other_body(body, field.body_id, field.meta.get("body_shape", {}))
     canon = body_in_canonical_pose(body)
     w_surf = field.query(torch.from_numpy(canon)).detach().cpu()
     surface_l1 = float((w_surf - torch.from_numpy(body.weights)).abs().sum(1).mean())

@@ -51,9 +51,11 @@ def check_body(body: BodyModel, arrays: dict) -> None:
     assert body.num_vertices == V
     np.testing.assert_allclose(body.vertices, v, atol=1e-6)
     np.testing.assert_allclose(body.joints, reg @ v, atol=1e-6)
-    np.testing.assert_allclose(body.joint_regressor, reg, atol=1e-7)
+    np.testing.assert_allclose(body.shape_space.regressor, reg, atol=1e-7)
     assert list(body.parents) == list(SMPL_PARENTS)
-    assert body.shapedirs.shape == (V, 3, 10)
+    assert body.shape_space.dirs.shape == (V, 3, 10)
+    assert body.shape_space.names[:2] == ("beta0", "beta1")
+    assert body.shape_space.basis == "betas"
     assert body.posedirs.shape == (V, 3, 207)
     assert body.weight_row_error() < 1e-5
     assert body.faces.dtype == np.int64
@@ -68,7 +70,7 @@ def test_plain_numpy_and_sparse_pickle(tmp_path, protocol):
     check_body(body, arrays)
     assert body.name == "smpl_neutral"
     assert load_body(path).fingerprint() == body.fingerprint()  # dispatch by suffix
-    shaped = body.with_betas(np.ones(10))
+    shaped = body.shaped(np.ones(10))
     assert not np.allclose(shaped.vertices, body.vertices)
 
 

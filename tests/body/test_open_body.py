@@ -32,7 +32,7 @@ def test_loads_with_smpl_joints_and_parents(body):
 
 def test_asset_size_and_notice():
     path = open_body_path()
-    assert path.stat().st_size < 3 * 1024 * 1024
+    assert path.stat().st_size < 4 * 1024 * 1024  # 3.4 MB, most of it the shape space
     notice = path.with_name("OPEN_BODY_NOTICE.md").read_text("utf-8")
     assert "CC0" in notice and "anny" in notice and "0.6.2" in notice
     assert "tools/build_open_body.py" in notice

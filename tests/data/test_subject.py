@@ -21,7 +21,7 @@ from tests.helpers import sphere_frame, write_ball_subject, write_broken_frames
 def test_frame_round_trip_and_subject(tmp_path):
     root = write_ball_subject(tmp_path / "subj")
     sub = open_subject(root)
-    assert sub.info == SubjectInfo(name="ball", outfit="none", betas=(0.5, -1.0))
+    assert sub.info == SubjectInfo(name="ball", outfit="none", shape={"beta0": 0.5, "beta1": -1.0})
     paths = sub.frame_paths("train")
     assert [p.name for p in paths] == ["0000.npz", "0001.npz"]
     original = sphere_frame("0001", 300, seed=1)
@@ -79,8 +79,11 @@ def test_subject_body_resolution(tmp_path):
     sub = open_subject(root)
     assert sub.body_path() == root / "bodies" / "mine.npz"
     assert sub.load_body().fingerprint() == body.fingerprint()
-    write_subject_info(root, SubjectInfo(name="s", betas=(1.0,)))
-    with pytest.raises(FiteError, match="shape blend shapes"):
+    write_subject_info(root, SubjectInfo(name="s", shape={"height": 0.7}))
+    tall = open_subject(root).load_body()
+    assert tall.shape_dict()["height"] == pytest.approx(0.7) and tall.height() > body.height()
+    write_subject_info(root, SubjectInfo(name="s", shape={"beta0": 1.0}))
+    with pytest.raises(FiteError, match=r"subject.toml.*shape.beta0.*unknown shape parameter"):
         open_subject(root).load_body()
     (root / "subject.toml").write_text('name = "s"\ncolour = "red"\n')
     with pytest.raises(FiteError, match="colour"):

@@ -1,5 +1,7 @@
 """The diffused skinning field: building it, queries and their gradients, files, checks."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -7,6 +9,7 @@ import torch
 from fite_core.bench.skinning import reference_grid_sample
 from fite_core.body.lbs import body_in_canonical_pose
 from fite_core.body.model import BodyModel
+from fite_core.body.shape import ShapeSpace
 from fite_core.errors import FiteError
 from fite_core.fileio import load_npz, save_npz_atomic
 from fite_core.skinning.diffused import (
@@ -121,6 +124,13 @@ def test_load_refuses_other_body_and_bad_metadata(sphere_field, tmp_path):
     assert "body_id" in str(exc.value) and str(path) in str(exc.value)
     with pytest.raises(FiteError, match="another body"):
         check_field(field, other)
+    # another shape of the same body is another body; the message names both shapes
+    v = body.num_vertices
+    space = ShapeSpace.smpl(np.full((v, 3, 2), 0.01, np.float32),
+                            np.full((24, v), 1.0 / v, np.float32))
+    shaped = dataclasses.replace(body, shape_space=space).shaped([1.0, 0.0])
+    with pytest.raises(FiteError, match=r"another shape.*beta0': 1\.0.*found.*shape \{\}"):
+        SkinningField.load(path, body=shaped)
     data = load_npz(path)
     cases = {
         "format": dict(data, format=np.array("something-else")),

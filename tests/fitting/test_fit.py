@@ -1,0 +1,136 @@
+"""Fitting the body to scans: the inside grid, the losses, a small fit, units and axes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from fite_core.body.lbs import pose_body
+from fite_core.data.scans import load_scan
+from fite_core.errors import FiteError
+from fite_core.eval.fitting import fit_errors
+from fite_core.fitting.fit import (
+    ScanFitConfig,
+    _BodyModel,
+    _Objective,
+    fit_scans,
+    scan_targets,
+    unique_names,
+    vertex_normals_batched,
+)
+from fite_core.fitting.inside import InsideGrid, point_areas
+from fite_core.geometry.ply import write_ply
+from tests.helpers import sphere_mesh
+
+#: a fit small enough for the test suite (the defaults take about a minute per scan)
+SMALL = dict(scan_points=2500, coarse_points=1200, body_points=1500, yaw_deg=(0.0, 180.0),
+             arms=("A",), align_rigid_steps=15, align_pose_steps=25, coarse_steps=60,
+             fine_steps=40, limb_steps=10, height_steps=10)
+
+
+def bare_scan(body, path, yaw_deg=30.0, shape="height=0.62,weight=0.3"):
+    """A PLY of the open body, shaped and posed (knee and elbow bent, arms lowered), turned
+    about the up axis; returns ``(path, true body, pose, transl)``."""
+    true = body.shaped(body.shape_space.parse(shape))
+    pose = np.zeros(72)
+    pose[1] = math.radians(yaw_deg)
+    pose[3 * 16 + 2], pose[3 * 17 + 2] = -0.8, 0.8
+    pose[3 * 1 + 0], pose[3 * 4 + 0] = -0.5, 0.7
+    pose[3 * 19 + 1] = 0.5
+    transl = np.array([0.2, 0.01, -0.1])
+    v = pose_body(true, pose[None], transl[None]).vertices[0].numpy()
+    write_ply(path, v, true.faces)
+    return path, true, pose, transl
+
+
+def test_inside_grid_of_a_mesh_and_of_points():
+    v, f = sphere_mesh(0.5, 3)
+    grid = InsideGrid.of_mesh(v, f, cell=0.05)
+    q = torch.tensor([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.75, 0.0, 0.0], [5.0, 0.0, 0.0]])
+    w = grid.query(q).numpy()
+    assert w[0] == pytest.approx(1.0, abs=0.02) and w[1] == pytest.approx(1.0, abs=0.05)
+    assert abs(w[2]) < 0.05 and w[3] == 0.0  # outside, and off the grid
+    n = v / np.linalg.norm(v, axis=1, keepdims=True)
+    pts = InsideGrid.of_points(v, n, point_areas(v), cell=0.05)
+    np.testing.assert_allclose(pts.query(q).numpy(), w, atol=0.1)
+    area = point_areas(v).sum()
+    assert area == pytest.approx(4 * math.pi * 0.25, rel=0.5)  # an estimate: only relative sizes matter
+    qq = q[:2].clone().requires_grad_(True)
+    grid.query(qq).sum().backward()
+    assert torch.isfinite(qq.grad).all()
+
+
+def test_inside_term_charges_only_vertices_out_of_the_clothing(tmp_path, open_body):
+    """A sphere scan around the pelvis: the body's legs and head stick out of it and pay;
+    shrunk inside a big sphere the same body pays nothing."""
+    model = _BodyModel(open_body)
+    cfg = ScanFitConfig(**SMALL)
+    centre = open_body.joints[0]
+    terms = {}
+    for radius in (0.4, 1.5):
+        v, f = sphere_mesh(radius, 3, center=tuple(centre))
+        cfg = ScanFitConfig(**dict(SMALL, cell=0.05))
+        write_ply(tmp_path / f"s{radius}.ply", v, f)
+        scan = load_scan(tmp_path / f"s{radius}.ply", unit="m")
+        obj = _Objective(model, scan_targets([scan], cfg), cfg, 1200, None)
+        obj.owner = [0]
+        verts = model.v0[None]
+        normals = vertex_normals_batched(verts, model.faces_t)
+        terms[radius] = obj.data_terms(verts, normals, 0.05)["inside"].item()
+    assert terms[0.4] > 1.0 and terms[1.5] == 0.0
+
+
+def test_a_small_fit_recovers_pose_and_shape(tmp_path, open_body):
+    path, true, pose, transl = bare_scan(open_body, tmp_path / "bare.ply")
+    cfg = ScanFitConfig(**SMALL)
+    res = fit_scans(scan_targets([load_scan(path)], cfg), open_body, cfg)
+    err = fit_errors(res.body, res.poses[0], res.transls[0], true, pose, transl, samples=4000)
+    assert err["surface_m"] < 0.015 and err["joint_m"] < 0.03
+    # this small schedule leaves the body about 4 cm short; the defaults: docs/results.md
+    assert abs(err["height_m"]) < 0.05 and res.scale == 1.0
+    assert res.scans[0].mean_scan_to_body_m < 0.015
+    assert res.body.shape_dict()["height"] > 0.55  # taller than the default
+    np.testing.assert_array_equal(res.body.weights, open_body.weights)
+
+
+def test_same_scan_in_centimetres_z_up_as_obj_ply_glb_gives_the_same_fit(tmp_path, open_body):
+    import trimesh
+
+    path, true, _, _ = bare_scan(open_body, tmp_path / "m.ply", yaw_deg=-20.0)
+    scan_m = load_scan(path)
+    v = scan_m.vertices.astype(np.float64)
+    cm_z_up = np.stack([v[:, 0], -v[:, 2], v[:, 1]], 1) * 100.0
+    mesh = trimesh.Trimesh(cm_z_up, true.faces, process=False)
+    files = []
+    for ext in ("obj", "ply", "glb"):
+        files.append(tmp_path / f"cm.{ext}")
+        mesh.export(files[-1])
+    cfg = ScanFitConfig(**dict(SMALL, coarse_steps=10, fine_steps=10))
+    fits = []
+    for p in files:
+        scan = load_scan(p)
+        assert (scan.unit, scan.up) == ("cm", "z")
+        np.testing.assert_allclose(scan.vertices, scan_m.vertices, atol=1e-4)
+        fits.append(fit_scans(scan_targets([scan], cfg), open_body, cfg))
+    for other in fits[1:]:
+        np.testing.assert_allclose(other.poses, fits[0].poses, atol=2e-3)
+        np.testing.assert_allclose(other.transls, fits[0].transls, atol=2e-3)
+        np.testing.assert_allclose(other.shape, fits[0].shape, atol=2e-3)
+
+
+def test_fitting_needs_normals_on_a_point_cloud_and_a_shape_space(tmp_path, open_body):
+    pts = np.random.default_rng(0).normal(size=(500, 3)) * [0.2, 0.8, 0.15] + [0, 0.9, 0]
+    write_ply(tmp_path / "cloud.ply", pts.astype(np.float32))
+    with pytest.raises(FiteError, match=r"cloud.ply.*point cloud needs normals"):
+        scan_targets([load_scan(tmp_path / "cloud.ply", unit="m")], ScanFitConfig(**SMALL))
+    with pytest.raises(FiteError, match="no scans"):
+        fit_scans([], open_body, ScanFitConfig(**SMALL))
+    with pytest.raises(FiteError, match="arms"):
+        ScanFitConfig(arms=("sideways",))
+
+
+def test_unique_names():
+    assert unique_names(["a/x.ply", "b/x.obj", "y.glb", "c/x.stl"]) == ["x", "x_2", "y", "x_3"]
