@@ -40,6 +40,7 @@ RUN_PROP = "fite_run_dir"
 MODE_PROP = "fite_mode"
 ARMATURE_PROP = "fite_armature"
 POINTS_PROP = "fite_points"
+PRECISION_PROP = "fite_precision"
 NORMAL_ATTR = "fite_normal"
 NODE_GROUP = "FITE Mesh to Points"
 MATERIAL = "FITE Points"
@@ -54,11 +55,12 @@ dense avatar reads as a closed surface instead of a sprinkle of dots."""
 # ------------------------------------------------------------------ loading
 
 
-def load_avatar(run_dir: str | Path) -> Any:
-    """``fite_core.avatar.Avatar.load(run_dir)`` (imported here: torch is optional)."""
+def load_avatar(run_dir: str | Path, precision: str = "fp32") -> Any:
+    """``fite_core.avatar.Avatar.load(run_dir, precision=...)`` (imported here: torch is
+    optional)."""
     from fite_core.avatar.model import Avatar
 
-    return Avatar.load(run_dir)
+    return Avatar.load(run_dir, precision=precision)
 
 
 def is_avatar_object(obj: Any) -> bool:
@@ -79,7 +81,7 @@ def live_avatar(obj: Any) -> LiveAvatar | None:
     if not run_dir or rt.live.get(uid + ":failed") == run_dir:
         return None
     try:
-        avatar = load_avatar(run_dir)
+        avatar = load_avatar(run_dir, str(obj.get(PRECISION_PROP, "fp32")))
     except Exception as exc:  # a missing dependency or a moved run folder
         print(f"FITE: cannot reload avatar for {obj.name!r} from {run_dir}: {exc}")
         rt.live[uid + ":failed"] = run_dir
@@ -270,6 +272,7 @@ def create_avatar_object(
     points: int | None = None,
     name: str = "FITE Avatar",
     radius: float | None = None,
+    precision: str = "fp32",
 ) -> Any:
     """Create the live avatar object for ``avatar`` driven by ``armature``.
 
@@ -302,6 +305,7 @@ def create_avatar_object(
     obj[MODE_PROP] = mode
     obj[ARMATURE_PROP] = armature.name
     obj[POINTS_PROP] = int(points or 0)
+    obj[PRECISION_PROP] = str(precision)
     if mode == "POINTS":
         add_points_modifier(obj, splat_radius(pts) if radius is None else radius)
     else:

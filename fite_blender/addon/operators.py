@@ -39,6 +39,11 @@ PROFILE_ITEMS = [("tiny", "Tiny", "seconds; smoke tests"),
                  ("paper", "Paper", "the published settings (GPU)")]
 MODE_ITEMS = [("POINTS", "Points", "the avatar's point cloud, rendered as small spheres"),
               ("MESH", "Mesh", "the template-topology mesh")]
+PRECISION_ITEMS = [
+    ("fp32", "Float32", "full precision"),
+    ("auto", "Auto", "bfloat16 where the CPU (AMX, AVX-512 BF16) or the GPU has it natively, "
+                     "else float32: several times faster, points within a few millimetres"),
+    ("bf16", "BFloat16", "bfloat16 always (slow where the hardware lacks it)")]
 # paths that may be relative to the .blend ("//..."): Blender 4.5+ warns about a "//" default
 # unless the property says it supports them
 PATH_OPTIONS = {"PATH_SUPPORTS_BLEND_RELATIVE"} if bpy.app.version >= (4, 5, 0) else set()
@@ -57,8 +62,12 @@ class FiteSceneSettings(bpy.types.PropertyGroup):
     armature: PointerProperty(name="Armature", type=bpy.types.Object,
                               poll=lambda self, obj: obj.type == "ARMATURE")
     mode: EnumProperty(name="Show As", items=MODE_ITEMS, default="POINTS")
-    points: IntProperty(name="Points", default=0, min=0,
-                        description="preview point budget (0 = all points)")
+    points: IntProperty(name="Points", default=0, min=0, max=200_000,
+                        description="points of the avatar: 0 = the model's own; fewer = a "
+                                    "preview subset; more = new points sampled on the "
+                                    "template, features carried over from the model's")
+    precision: EnumProperty(name="Precision", items=PRECISION_ITEMS, default="fp32",
+                            description="the networks' arithmetic")
     bake_dir: StringProperty(name="Bake Folder", subtype="DIR_PATH", default="//fite_bake/",
                              options=PATH_OPTIONS)
     bake_ply: BoolProperty(name="PLY per Frame", default=False)
@@ -216,12 +225,14 @@ def menu_import(self, context):
 
 
 def load_avatar_onto(context: Any, run_dir: str | Path, armature: Any, mode: str = "POINTS",
-                     points: int = 0, name: str = "FITE Avatar") -> Any:
+                     points: int = 0, name: str = "FITE Avatar", precision: str = "fp32"
+                     ) -> Any:
     """Load a stage-two run and create its live avatar object on ``armature``."""
     run_dir = str(Path(bpy.path.abspath(str(run_dir))))
-    avatar = avatar_object.load_avatar(run_dir)
+    avatar = avatar_object.load_avatar(run_dir, precision)
     return avatar_object.create_avatar_object(context, avatar, armature, run_dir=run_dir,
-                                              mode=mode, points=points or None, name=name)
+                                              mode=mode, points=points or None, name=name,
+                                              precision=precision)
 
 
 def _pick_armature(context: Any, name: str) -> Any:
@@ -247,12 +258,16 @@ class FITE_OT_load_avatar(Reporting, bpy.types.Operator):
     armature: StringProperty(name="Armature", description="armature object name "
                              "(default: the panel's armature or the active object)")
     mode: EnumProperty(name="Show As", items=MODE_ITEMS, default="POINTS")
-    points: IntProperty(name="Points", default=0, min=0, description="0 = all points")
+    points: IntProperty(name="Points", default=0, min=0, max=200_000,
+                        description="0 = the model's own points; fewer = a preview subset; "
+                                    "more are sampled on the template")
+    precision: EnumProperty(name="Precision", items=PRECISION_ITEMS, default="fp32")
 
     def invoke(self, context, event):
         s = _settings(context)
         if not self.directory and s.run_dir:
             self.directory, self.mode, self.points = s.run_dir, s.mode, s.points
+            self.precision = s.precision
             return self.execute(context)
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
@@ -261,7 +276,8 @@ class FITE_OT_load_avatar(Reporting, bpy.types.Operator):
         if not self.directory:
             raise ValueError("choose a run folder")
         arm = _pick_armature(context, self.armature)
-        obj = load_avatar_onto(context, self.directory, arm, self.mode, self.points)
+        obj = load_avatar_onto(context, self.directory, arm, self.mode, self.points,
+                               precision=self.precision)
         self.report({"INFO"}, f"{obj.name}: {len(obj.data.vertices)} vertices on {arm.name}")
         return {"FINISHED"}
 

@@ -69,6 +69,7 @@ class FITE_PT_avatar(_FitePanel, bpy.types.Panel):
         row = layout.row()
         row.prop(s, "mode", expand=True)
         layout.prop(s, "points")
+        layout.prop(s, "precision")
         layout.operator("fite.load_avatar", icon="OUTLINER_OB_POINTCLOUD")
         obj = context.active_object
         live = avatar_object.live_avatar(obj) if avatar_object.is_avatar_object(obj) else None

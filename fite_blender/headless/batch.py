@@ -45,7 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="the .blend to write")
     p.add_argument("--body", default="open", help="'open' or an SMPL .pkl/.npz")
     p.add_argument("--mode", choices=("points", "mesh"), default="points")
-    p.add_argument("--points", type=int, default=0, help="point budget (0 = all)")
+    p.add_argument("--points", type=int, default=0,
+                   help="points (0 = the model's; more are sampled on the template)")
+    p.add_argument("--precision", choices=("fp32", "bf16", "auto"), default="auto",
+                   help="the networks' arithmetic: auto = bf16 where the CPU or GPU has it")
     p.add_argument("--render", help="folder for rendered PNG frames (Cycles, CPU)")
     p.add_argument("--frames", type=parse_frames, help="frames to render, a:b (inclusive)")
     p.add_argument("--resolution", type=int, default=256, help="render height in pixels")
@@ -197,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
         context = bpy.context
         arm = operators.import_motion(context, args.motion, args.body)
         obj = operators.load_avatar_onto(context, args.avatar, arm, args.mode.upper(),
-                                         args.points)
+                                         args.points, precision=args.precision)
         scene = context.scene
         info: dict[str, Any] = {"armature": arm.name, "avatar": obj.name,
                                 "vertices": len(obj.data.vertices),

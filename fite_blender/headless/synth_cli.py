@@ -24,7 +24,7 @@ from fite_core.errors import FiteError
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("synth", help="simulate a synthetic clothed subject (Blender cloth)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--outfit", default="dress", help="dress, skirt, shirt or tight")
+    p.add_argument("--outfit", default="dress", help="dress, gown, skirt, shirt or tight")
     p.add_argument("--shape", default=None,
                    help=f"{SHAPE_HELP}; the subject is made on the shaped open body")
     p.add_argument("--motions", default="walk,run,squat,twist",

@@ -24,6 +24,9 @@ class AvatarConfig:
     training over which both learning rates fall (half cosine) to 5 % (0 = constant, the
     paper's). ``mesh_knn``: neighbours whose features a mesh vertex takes;
     ``mesh_smooth``: smoothing passes over the mesh output's displacements from plain LBS.
+    ``precision``: ``fp32``, ``bf16`` or ``auto`` (bf16 where the CPU or GPU has it
+    natively): the U-Nets and the decoder train in it under autocast; posing, the losses
+    and the optimiser stay float32 (:func:`fite_core.device.resolve_precision`).
     """
 
     profile: str = "paper"
@@ -51,6 +54,7 @@ class AvatarConfig:
     log_every: int = 10
     mesh_knn: int = 8
     mesh_smooth: int = 10
+    precision: str = "fp32"
     seed: int = 0
 
 

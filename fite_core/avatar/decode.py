@@ -80,7 +80,8 @@ def decode_points(
     canon: torch.Tensor | None = None,
     weights: torch.Tensor | None = None,
     uv: torch.Tensor | None = None,
-    chunk_rows: int = 1 << 17,
+    chunk_rows: int | None = None,
+    dtype: torch.dtype = torch.float32,
 ) -> dict[str, torch.Tensor]:
     """Run the model for one subject.
 
@@ -89,6 +90,13 @@ def decode_points(
             points given by ``canon``/``weights``/``uv``, e.g. mesh vertices).
         poses, transl: ``[B, 72]``, ``[B, 3]``.
         index: optional ``[K]`` subset of the points.
+        chunk_rows: rows of the decoder per call at inference (default: 131 072 in float32,
+            8 192 in bfloat16, whose elementwise softplus runs faster on rows that stay in
+            the cache).
+        dtype: the precision of the U-Nets and the decoder
+            (:func:`fite_core.device.resolve_precision`): at inference the decoder runs
+            on its folded weights in it, in training both run under autocast; posing, the
+            correction and the outputs stay float32.
 
     Returns:
         dict with ``points [B,K,3]``, ``normals [B,K,3]`` (unit), ``offset [B,K,3]`` (the
@@ -102,14 +110,21 @@ def decode_points(
         canon, weights, uv, features = canon[index], weights[index], uv[:, index], features[index]
     b, n = poses.shape[0], canon.shape[0]
     posmaps = subject.posmaps(poses)
-    pose_feat = nets.pose_features(posmaps, uv)  # [B,N,64]
-    static = torch.cat([features, canon], 1)  # [N,67]
-    rows = torch.cat([pose_feat, static[None].expand(b, -1, -1)], 2).reshape(b * n, -1)
-    if rows.shape[0] <= chunk_rows or torch.is_grad_enabled():
-        r, nrm = nets.decoder(rows)
+    training = torch.is_grad_enabled()
+    low = dtype != torch.float32
+    with torch.autocast(posmaps.device.type, dtype=dtype, enabled=low):
+        pose_feat = nets.pose_features(posmaps, uv)  # [B,N,64]
+    work = dtype if low and not training else torch.float32
+    static = torch.cat([features, canon], 1).to(work)  # [N,67]
+    rows = torch.cat([pose_feat.to(work), static[None].expand(b, -1, -1)], 2).reshape(b * n, -1)
+    if training:
+        with torch.autocast(rows.device.type, dtype=dtype, enabled=low):
+            r, nrm = nets.decoder(rows)
+        r, nrm = r.float(), nrm.float()
     else:
-        parts = [nets.decoder(rows[i:i + chunk_rows]) for i in range(0, rows.shape[0],
-                                                                     chunk_rows)]
+        step = chunk_rows or (8192 if low else 1 << 17)
+        parts = [nets.decoder.infer(rows[i:i + step], work)
+                 for i in range(0, rows.shape[0], step)]
         r = torch.cat([p[0] for p in parts])
         nrm = torch.cat([p[1] for p in parts])
     r = r.view(b, n, 3) * OFFSET_SCALE

@@ -21,14 +21,25 @@ from fite_core.avatar.mesh_mask import load_mesh_mask
 from fite_core.avatar.networks import GEOM_CHANNELS, AvatarNets, make_nets
 from fite_core.avatar.posmap import PosmapConfig
 from fite_core.body.lbs import skin_points
-from fite_core.device import resolve_device
+from fite_core.device import resolve_device, resolve_precision
 from fite_core.errors import FiteError
 from fite_core.fileio import load_config
-from fite_core.geometry.mesh import compact_faces, smooth_vertex_values, smoothing_step
+from fite_core.geometry.mesh import (
+    compact_faces,
+    sample_mesh_surface,
+    smooth_vertex_values,
+    smoothing_step,
+)
 from fite_core.runs import CHECKPOINT_FILE, CONFIG_FILE, load_checkpoint_file
 from fite_core.template.package import ClothedTemplate
 
 SHIPPED_AVATAR = "demo_avatar"
+
+
+#: the most points :meth:`Avatar.pose` makes (the paper's avatars have 50 000)
+MAX_POINTS = 200_000
+#: neighbours whose features a new point takes (paper A.6: k = 16)
+DENSE_KNN = 16
 
 
 def shipped_avatar_dir() -> Path:
@@ -51,12 +62,16 @@ class Avatar:
         template: the subject's :class:`ClothedTemplate`.
         mesh_faces: ``[Fm, 3]`` faces of the template-topology mesh.
         subjects: names of the subjects in the run; ``subject`` the one this avatar poses.
+        dtype: the precision of the U-Nets and the decoder (``precision``: ``fp32``,
+            ``bf16`` or ``auto``, :func:`fite_core.device.resolve_precision`).
     """
 
     def __init__(self, run_dir: Path, config: AvatarConfig, nets: AvatarNets,
                  states: list[SubjectState], features: list[torch.Tensor], subject: int,
-                 device: torch.device, mesh_keep: np.ndarray | None = None) -> None:
+                 device: torch.device, mesh_keep: np.ndarray | None = None,
+                 precision: str | torch.dtype = "fp32") -> None:
         self.run_dir = run_dir
+        self.dtype = resolve_precision(precision, device)
         self.config = config
         self.nets = nets.eval()
         self.states = states
@@ -64,6 +79,7 @@ class Avatar:
         self.subject_index = subject
         self.device = device
         self._mesh: tuple[torch.Tensor, ...] | None = None
+        self._dense: tuple[int, tuple[torch.Tensor, ...]] | None = None
         self._smoother: Any = None
         tpl = states[subject].template
         self.mesh_vertex_index, self._mesh_faces = compact_faces(
@@ -74,7 +90,8 @@ class Avatar:
 
     @classmethod
     def load(cls, run_dir: str | Path, subject: int | str = 0,
-             device: str | torch.device | None = None, mesh_mask: bool = True) -> Avatar:
+             device: str | torch.device | None = None, mesh_mask: bool = True,
+             precision: str = "fp32") -> Avatar:
         """Load a run folder (``config.toml`` + ``checkpoint.pt`` + ``templates/``, and
         ``mesh_mask.npz`` when there, unless ``mesh_mask`` is False:
         :mod:`fite_core.avatar.mesh_mask`)."""
@@ -101,7 +118,7 @@ class Avatar:
                             expected=f"0..{len(states) - 1}", found=str(subject))
         keep = load_mesh_mask(run_dir, subject, len(states[subject].template.mesh_faces)) \
             if mesh_mask else None
-        return cls(run_dir, config, nets, states, feats, subject, dev, keep)
+        return cls(run_dir, config, nets, states, feats, subject, dev, keep, precision)
 
     @property
     def state(self) -> SubjectState:
@@ -130,15 +147,16 @@ class Avatar:
         p, _ = check_motion(np.asarray(pose, dtype=np.float32).reshape(-1), None)
         return self.state.posmaps(p)[0].cpu().numpy()
 
-    def _run(self, poses: Any, transl: Any, frame_batch: int, **kw: Any
+    def _run(self, poses: Any, transl: Any, frame_batch: int,
+             features: torch.Tensor | None = None, **kw: Any
              ) -> tuple[np.ndarray, np.ndarray]:
         p, t = check_motion(poses, transl)
-        feats = self.features[self.subject_index]
+        feats = self.features[self.subject_index] if features is None else features
         outs_p, outs_n = [], []
         with torch.inference_mode():
             for i in range(0, p.shape[0], frame_batch):
                 out = decode_points(self.nets, self.state, feats, p[i:i + frame_batch].to(
-                    self.device), t[i:i + frame_batch].to(self.device), **kw)
+                    self.device), t[i:i + frame_batch].to(self.device), dtype=self.dtype, **kw)
                 outs_p.append(out["points"].float().cpu().numpy())
                 outs_n.append(out["normals"].float().cpu().numpy())
         return np.concatenate(outs_p), np.concatenate(outs_n)
@@ -147,17 +165,47 @@ class Avatar:
              ) -> tuple[np.ndarray, np.ndarray]:
         """Posed points and normals ``[T, N, 3]`` float32 in the scan world frame (Y-up).
 
-        ``points``: a preview budget (a fixed subset of the model points, the same for every
-        frame and call); None = all.
+        ``points``: how many, the same for every frame and call; None = the model points.
+        Fewer than the model has: a fixed subset of them (a preview budget). More (up to
+        :data:`MAX_POINTS`): the model points and new ones sampled on the template's kept
+        mesh faces, whose geometric features are carried over from the model points by
+        kNN inverse-distance weighting (``k = 16``, as paper A.6 initialises a new scan's).
         """
-        index = None
-        if points is not None:
-            if int(points) < 1:
-                raise FiteError("point budget must be positive", field="points",
-                                expected=">= 1", found=str(points))
-            if int(points) < self.num_points:
-                index = self._preview_order[: int(points)]
-        return self._run(poses, transl, frame_batch, index=index)
+        if points is None:
+            return self._run(poses, transl, frame_batch)
+        n = int(points)
+        if not 1 <= n <= MAX_POINTS:
+            raise FiteError("point budget out of range", field="points",
+                            expected=f"1..{MAX_POINTS}", found=str(points))
+        if n <= self.num_points:
+            return self._run(poses, transl, frame_batch, index=self._preview_order[:n])
+        feats, canon, weights, uv = self._dense_inputs(n)
+        return self._run(poses, transl, frame_batch, canon=canon, weights=weights, uv=uv,
+                         features=feats)
+
+    def _dense_inputs(self, n: int) -> tuple[torch.Tensor, ...]:
+        """Features, canonical points, weights and projections of ``n`` points: the model
+        points, then ``n - num_points`` samples of the kept mesh faces (seeded, so every
+        call gives the same points)."""
+        if self._dense is not None and self._dense[0] == n:
+            return self._dense[1]
+        st, tpl = self.state, self.template
+        mv = np.asarray(tpl.mesh_vertices, dtype=np.float32)[self.mesh_vertex_index]
+        mw = np.asarray(tpl.mesh_weights, dtype=np.float32)[self.mesh_vertex_index]
+        extra, fidx, bary = sample_mesh_surface(mv, self.mesh_faces, n - self.num_points,
+                                                seed=1)
+        extra = extra.astype(np.float32)
+        w = (mw[self.mesh_faces[fidx]] * bary[..., None]).sum(1).astype(np.float32)
+        feats = idw_features(st.points_np, self.features[self.subject_index].cpu().numpy(),
+                             extra, k=DENSE_KNN)
+        dev = self.device
+        out = (torch.cat([self.features[self.subject_index],
+                          torch.as_tensor(feats, device=dev)]),
+               torch.cat([st.points, torch.as_tensor(extra, device=dev)]),
+               torch.cat([st.weights, torch.as_tensor(w, device=dev)]),
+               torch.cat([st.uv, torch.as_tensor(st.renderer.project(extra), device=dev)], 1))
+        self._dense = (n, out)
+        return out
 
     def _mesh_inputs(self) -> tuple[torch.Tensor, ...]:
         if self._mesh is None:
@@ -188,7 +236,7 @@ class Avatar:
             for i in range(0, p.shape[0], frame_batch):
                 o = decode_points(self.nets, self.state, feats, p[i:i + frame_batch].to(
                     self.device), t[i:i + frame_batch].to(self.device), canon=mv, weights=mw,
-                    uv=uv)
+                    uv=uv, dtype=self.dtype)
                 out.append(o["points"].float().cpu().numpy())
         verts = np.concatenate(out)
         if self.config.mesh_smooth > 0:

@@ -147,31 +147,70 @@ class Decoder(nn.Module):
         return 2 * macs
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if not (self.training or torch.is_grad_enabled()):
+            return self.infer(x)
         inp = x
-        fast = not (self.training or torch.is_grad_enabled())
         for i, (lin, bn) in enumerate(zip(self.trunk, self.trunk_bn, strict=True)):
             if i == 4:
                 x = torch.cat([x, inp], 1)
-            if fast:
-                w, b = fold_bn(lin.weight, lin.bias, bn)
-                x = _softplus_(torch.addmm(b, x, w.t()))
-            else:
-                x = F.softplus(bn(lin(x)))
+            x = F.softplus(bn(lin(x)))
         m = x.shape[0]
         h = x.view(m, 2, self.width).transpose(0, 1)  # [2, M, W]
-        if fast:
+        h = torch.baddbmm(self.head_b1, h, self.head_w1)  # [2, M, W]
+        h = self.head_bn(h.transpose(0, 1).reshape(m, 2 * self.width))
+        h = F.softplus(h).view(m, 2, self.width).transpose(0, 1)
+        out = torch.baddbmm(self.head_b2, h, self.head_w2)  # [2, M, 3]
+        return out[0], out[1]
+
+    def folded(self, dtype: torch.dtype = torch.float32) -> dict[str, list[torch.Tensor]]:
+        """The eval-mode weights with every batch norm folded in, in ``dtype``, made once
+        and kept until a parameter or a running statistic changes (their version counters
+        are the key). ``trunk``: ``[W_t [in, out], b [out]]`` per layer (the skip layer's
+        weight split into the part for the trunk and the part for the input, so the input
+        is never concatenated); ``head``: ``[w1 [2, W, W], b1, w2 [2, W, 3], b2]``."""
+        tensors = list(self.parameters()) + list(self.buffers())
+        key = (dtype, tensors[0].device, tuple(t._version for t in tensors))
+        cache = self.__dict__.setdefault("_folded_cache", {})
+        if key in cache:
+            return cache[key]
+        with torch.no_grad():
+            trunk = []
+            for lin, bn in zip(self.trunk, self.trunk_bn, strict=True):
+                w, b = fold_bn(lin.weight, lin.bias, bn)
+                trunk += [w.t().contiguous(), b]
+            w4 = trunk[8]  # [width + in, out]: the trunk's rows, then the input's
+            trunk[8:9] = [w4[: self.width].contiguous(), w4[self.width:].contiguous()]
             bn = self.head_bn
             scale = (bn.weight / torch.sqrt(bn.running_var + bn.eps)).view(2, 1, self.width)
             shift = (bn.bias - bn.running_mean * scale.view(-1)).view(2, 1, self.width)
-            w1 = self.head_w1 * scale
-            b1 = self.head_b1 * scale + shift
-            h = _softplus_(torch.baddbmm(b1, h, w1))
-        else:
-            h = torch.baddbmm(self.head_b1, h, self.head_w1)  # [2, M, W]
-            h = self.head_bn(h.transpose(0, 1).reshape(m, 2 * self.width))
-            h = F.softplus(h).view(m, 2, self.width).transpose(0, 1)
-        out = torch.baddbmm(self.head_b2, h, self.head_w2)  # [2, M, 3]
-        return out[0], out[1]
+            head = [self.head_w1 * scale, self.head_b1 * scale + shift, self.head_w2,
+                    self.head_b2]
+            out = {"trunk": [t.to(dtype) for t in trunk], "head": [t.to(dtype) for t in head]}
+        cache.clear()  # one entry: the old weights are not needed again
+        cache[key] = out
+        return out
+
+    def infer(self, x: torch.Tensor, dtype: torch.dtype = torch.float32
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Inference on rows ``x [M, in]`` with the folded weights (:meth:`folded`) in
+        ``dtype`` (bfloat16: the matmuls run on the CPU's AMX or AVX-512 BF16 units); the
+        outputs ``(offset, normal) [M, 3]`` are float32. The layout of ``trunk``: layers 0-3
+        at ``[2i, 2i+1]``, the skip layer's ``W_h, W_inp, b`` at 8-10, the last at 11-12."""
+        f = self.folded(dtype)
+        t = f["trunk"]
+        inp = x.to(dtype)
+        h = inp
+        for i in range(4):
+            h = _softplus_(torch.addmm(t[2 * i + 1], h, t[2 * i]))
+        # the skip layer: [h, inp] @ W = h @ W_h + inp @ W_inp
+        h = _softplus_(torch.addmm(t[10], h, t[8]).addmm_(inp, t[9]))
+        h = _softplus_(torch.addmm(t[12], h, t[11]))
+        m = h.shape[0]
+        w1, b1, w2, b2 = f["head"]
+        hh = h.view(m, 2, self.width).transpose(0, 1)  # [2, M, W]
+        hh = _softplus_(torch.baddbmm(b1, hh, w1))
+        out = torch.baddbmm(b2, hh, w2)  # [2, M, 3]
+        return out[0].float(), out[1].float()
 
 
 

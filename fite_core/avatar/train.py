@@ -33,7 +33,7 @@ from fite_core.avatar.model import CHECKPOINT_FORMAT, Avatar
 from fite_core.avatar.networks import GEOM_CHANNELS, make_nets
 from fite_core.avatar.posmap import PosmapConfig
 from fite_core.data.subject import SubjectFrames, load_subject_frames
-from fite_core.device import resolve_device
+from fite_core.device import resolve_device, resolve_precision
 from fite_core.errors import FiteError
 from fite_core.fileio import load_config, save_config
 from fite_core.runs import LoopResult, RunFolder, run_loop
@@ -77,6 +77,7 @@ class Trainer:
         self.subjects = subjects
         self.device = device
         self.train_networks = train_networks
+        self.dtype = resolve_precision(config.precision, device)
         torch.manual_seed(config.seed)
         self.nets = make_nets(config).to(device)
         pm_cfg = PosmapConfig(resolution=config.resolution)
@@ -144,7 +145,8 @@ class Trainer:
         self.nets.train(self.train_networks)
         poses = torch.as_tensor(d.poses[frames], device=dev)
         transl = torch.as_tensor(d.transl[frames], device=dev)
-        out = decode_points(self.nets, self.states[s], self.features[s], poses, transl)
+        out = decode_points(self.nets, self.states[s], self.features[s], poses, transl,
+                            dtype=self.dtype)
         lam_n = lambda_n_at(cfg, self.step, total)
         loss, parts = batch_loss(cfg, out, self.features[s], torch.as_tensor(gt, device=dev),
                                  torch.as_tensor(gt_n, device=dev), lam_n)

@@ -9,11 +9,17 @@ import torch
 from fite_core.device import default_device
 
 
-def matmul_gflops(n: int = 1024, reps: int = 5, device: torch.device | None = None) -> float:
-    """Dense float32 ``n x n`` matmul rate (GFLOP/s) on ``device`` (default: CUDA when present,
-    else the CPU), measured now."""
+def matmul_gflops(n: int = 1024, reps: int = 5, device: torch.device | None = None,
+                  dtype: torch.dtype = torch.float32,
+                  shape: tuple[int, int, int] | None = None) -> float:
+    """Dense matmul rate (GFLOP/s) on ``device`` (default: CUDA when present, else the CPU)
+    in ``dtype``, measured now: ``[m, k] @ [k, n]`` for ``shape = (m, k, n)``, default an
+    ``n x n`` square. Stage two's decoder is compared with ``(rows, 256, 256)``, the shape
+    of its layers."""
     dev = device or default_device()
-    a, b = torch.randn(n, n, device=dev), torch.randn(n, n, device=dev)
+    m, k, nn = shape if shape is not None else (n, n, n)
+    a = torch.randn(m, k, device=dev).to(dtype)
+    b = torch.randn(k, nn, device=dev).to(dtype)
     a @ b
     if dev.type == "cuda":
         torch.cuda.synchronize()
@@ -22,4 +28,4 @@ def matmul_gflops(n: int = 1024, reps: int = 5, device: torch.device | None = No
         a @ b
     if dev.type == "cuda":
         torch.cuda.synchronize()
-    return 2.0 * n ** 3 * reps / (time.perf_counter() - t) / 1e9
+    return 2.0 * m * k * nn * reps / (time.perf_counter() - t) / 1e9

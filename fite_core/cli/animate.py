@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from fite_core.cli.output import print_json
+from fite_core.device import PRECISIONS, precision_name
 from fite_core.errors import FiteError
 from fite_core.progress import progress
 
@@ -26,10 +27,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--format", default="ply,npz", help="comma-separated: ply,npz,pc2")
     p.add_argument("--mesh", action="store_true", help="also write the template-topology mesh")
-    p.add_argument("--points", type=int, default=None, help="preview point budget")
+    p.add_argument("--points", type=int, default=None,
+                   help="points per frame: fewer than the model's = a fixed subset; more "
+                        "(up to 200000) = new points sampled on the template, features "
+                        "carried over from the model's by kNN (paper A.6)")
     p.add_argument("--frames", type=int, default=None, help="frames of a built-in motion")
     p.add_argument("--subject", default="0", help="subject of the run (index or name)")
     p.add_argument("--batch", type=int, default=4, help="frames per inference batch")
+    p.add_argument("--precision", default="auto", choices=PRECISIONS,
+                   help="the networks' precision: bf16 where the CPU (AMX, AVX-512 BF16) or "
+                        "the GPU has it natively (auto), or fp32")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_animate)
@@ -37,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def animate(run: Path, motion: str, out: Path, formats: tuple[str, ...], mesh: bool = False,
             points: int | None = None, frames: int | None = None, subject: int | str = 0,
-            batch: int = 4, quiet: bool = False) -> dict:
+            batch: int = 4, quiet: bool = False, precision: str = "auto") -> dict:
     """Run ``fite animate``; returns a summary dict (files written, counts)."""
     from fite_core.avatar.model import Avatar
     from fite_core.fileio import save_npz_atomic
@@ -49,7 +56,7 @@ def animate(run: Path, motion: str, out: Path, formats: tuple[str, ...], mesh: b
     if bad or not formats:
         raise FiteError("unknown output format", field="--format", expected=f"some of {FORMATS}",
                         found=",".join(bad) or "none")
-    av = Avatar.load(run, subject=subject)
+    av = Avatar.load(run, subject=subject, precision=precision)
     seq = load_motion(motion, frames=frames)
     seq = seq.retarget(np.asarray(av.template.body_joints[0]))
     out.mkdir(parents=True, exist_ok=True)
@@ -93,6 +100,7 @@ def animate(run: Path, motion: str, out: Path, formats: tuple[str, ...], mesh: b
             written += [str(out / "mesh.pc2"), str(out / "rest_mesh.ply")]
     return {"run": str(run), "motion": seq.source, "frames": int(len(pts)),
             "points": int(pts.shape[1]), "fps": float(seq.fps),
+            "precision": precision_name(av.dtype),
             "mesh_vertices": int(mverts.shape[1]) if mverts is not None else 0,
             "files": len(written), "out": str(out)}
 
@@ -101,7 +109,7 @@ def cmd_animate(args: argparse.Namespace) -> int:
     formats = tuple(f.strip() for f in args.format.split(",") if f.strip())
     which: int | str = int(args.subject) if args.subject.isdigit() else args.subject
     rep = animate(args.avatar, args.motion, args.out, formats, args.mesh, args.points,
-                  args.frames, which, args.batch, args.quiet)
+                  args.frames, which, args.batch, args.quiet, args.precision)
     if args.json:
         print_json(rep)
     else:

@@ -34,6 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--points", type=int, default=None,
                     help="template points per subject (0 = all; default from the profile)")
     tr.add_argument("--seed", type=int, default=None)
+    tr.add_argument("--precision", default=None, choices=("fp32", "bf16", "auto"),
+                    help="the networks' precision in training (default: the profile's, fp32)")
     tr.add_argument("--fresh", action="store_true", help="do not resume; start over")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.add_argument("--json", action="store_true", help="print the final log record as JSON")
@@ -110,6 +112,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     be.add_argument("--profiles", default="cpu,paper")
     be.add_argument("--points", default="50000,10000")
     be.add_argument("--frames", type=int, default=2)
+    be.add_argument("--precision", default="fp32,bf16",
+                    help="comma-separated precisions to time (fp32, bf16, auto); each row "
+                         "beside the same-run matmul rate of its own precision")
+    be.add_argument("--train", action="store_true",
+                    help="also time training steps per precision (the first profile, the "
+                         "largest point count)")
     be.add_argument("--json", action="store_true")
     be.set_defaults(func=cmd_bench)
 
@@ -128,6 +136,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         over["num_points"] = args.points
     if args.seed is not None:
         over["seed"] = args.seed
+    if args.precision is not None:
+        over["precision"] = args.precision
     cfg = profile_config(args.profile, **over)
     rec = train_avatar(_paths(args.subjects), _paths(args.template), args.out, cfg,
                        resume=not args.fresh, progress=not args.quiet)
@@ -211,6 +221,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     profiles = tuple(p for p in args.profiles.split(",") if p)
     counts = tuple(int(p) for p in args.points.split(",") if p)
-    for row in bench_avatar(profiles, counts, frames=args.frames):
+    precisions = tuple(p for p in args.precision.split(",") if p)
+    for row in bench_avatar(profiles, counts, frames=args.frames, precisions=precisions):
         print_json(row)
+    if args.train:
+        from fite_core.bench.avatar import bench_avatar_training
+
+        for row in bench_avatar_training(profiles[0], max(counts), precisions=precisions):
+            print_json(row)
     return 0

@@ -1,10 +1,14 @@
 """Procedural garments fitted around a body in FITE's canonical pose (pure numpy, no bpy).
 
-Four outfits for the synthetic benchmark (``fite_blender.synth`` simulates them):
+Five outfits for the synthetic benchmark (``fite_blender.synth`` simulates them):
 
 - ``dress``: a strapless fit-and-flare dress: a fitted bodice from just under the arms over
   the hips, and a flared skirt to just below the knee. A ring grid (quads), pinned down to
   the widest level of the hips.
+- ``gown``: a long dress: the dress's bodice, and a skirt flared to the ankles, its hem
+  standing far off the legs (``gown_flare``: 30 cm or more from the legs at the hem) -- the
+  case where an avatar's template must bridge the space between the legs (ReSynth's long
+  dresses in the paper).
 - ``skirt``: a short flared skirt from the waist to mid-thigh, pinned at the waistband.
 - ``shirt``: a loose short-sleeved shirt (4 cm off the body) over shorts (2 cm off), pinned
   at the shoulders and the shorts' waistband.
@@ -12,7 +16,7 @@ Four outfits for the synthetic benchmark (``fite_blender.synth`` simulates them)
   every vertex pinned to the skinned body (weight 0.8: it follows the body, CAPE-like),
   firmly (1.0) at the waist and shoulders.
 
-Dress and skirt are star-shaped rings: at each height the convex hull of the body's
+Dress, gown and skirt are star-shaped rings: at each height the convex hull of the body's
 cross-section (arms left out) plus ease, falling monotonically below the hips and flared.
 Shirt, shorts and suit are offset surfaces of the body (marching cubes of the distance to the
 body mesh) clipped by planes and cylinders at the openings. All geometry is in body space
@@ -39,7 +43,9 @@ from fite_core.geometry.mesh import (
     vertex_adjacency,
 )
 
-OUTFITS: tuple[str, ...] = ("dress", "skirt", "shirt", "tight")
+OUTFITS: tuple[str, ...] = ("dress", "gown", "skirt", "shirt", "tight")
+#: the ring garments (the others are offset surfaces)
+RING_OUTFITS: tuple[str, ...] = ("dress", "gown", "skirt")
 
 
 _J = {name: i for i, name in enumerate(SMPL_JOINT_NAMES)}
@@ -59,6 +65,8 @@ class GarmentConfig:
         ease: extra room of fitted parts over the body, metres (dress bodice, waistbands).
         flare: radius gained per metre below the hips (dress and skirt).
         hem_below_knee: how far the dress's hem lies below the knee joints, metres.
+        gown_flare: the gown's flare (radius gained per metre below the hips).
+        gown_hem_above_ankle: how far the gown's hem lies above the ankle joints, metres.
         smooth_weights: Laplacian smoothing iterations of the skinning weights.
     """
 
@@ -67,6 +75,8 @@ class GarmentConfig:
     ease: float = 0.015
     flare: float = 0.05
     hem_below_knee: float = 0.03
+    gown_flare: float = 0.65
+    gown_hem_above_ankle: float = 0.0
     smooth_weights: int = 8
 
 
@@ -195,9 +205,14 @@ def _ring_garment(body: BodyModel, cfg: GarmentConfig) -> tuple[np.ndarray, np.n
     prof = _slab_hull_profile(verts, not_arm, center, probe, 0.015, th_probe)
     y_waist = float(probe[np.argmin(prof.mean(1))])
 
+    flare = float(cfg.gown_flare if cfg.outfit == "gown" else cfg.flare)
     if cfg.outfit == "dress":
         y_top = armpit - 0.03
         y_bottom = y_knee - float(cfg.hem_below_knee)
+    elif cfg.outfit == "gown":
+        y_top = armpit - 0.03
+        y_ankle = float(joints[[_J["L_ankle"], _J["R_ankle"]], 1].mean())
+        y_bottom = y_ankle + float(cfg.gown_hem_above_ankle)
     else:  # skirt
         y_top = y_waist
         y_bottom = y_hipj - 0.42 * (y_hipj - y_knee)
@@ -211,8 +226,8 @@ def _ring_garment(body: BodyModel, cfg: GarmentConfig) -> tuple[np.ndarray, np.n
         y_wide = float(rows[hip_rows][np.argmax(raw_tmp[hip_rows].mean(1))])
     else:
         y_wide = float(rows[0])
-    circ = float(2 * np.pi * raw_tmp.mean()) + 2 * np.pi * cfg.flare * max(0.0, y_wide
-                                                                            - y_bottom) / 2
+    circ = float(2 * np.pi * raw_tmp.mean()) + 2 * np.pi * flare * max(0.0, y_wide
+                                                                        - y_bottom) / 2
     n_k = max(12, int(round(circ / res)))
     theta = np.linspace(0, 2 * np.pi, n_k, endpoint=False)
     raw = _slab_hull_profile(verts, not_arm, center, rows, half, theta)
@@ -228,7 +243,7 @@ def _ring_garment(body: BodyModel, cfg: GarmentConfig) -> tuple[np.ndarray, np.n
         for i in range(first, n_rows):  # fall straight down from the widest level
             r[i] = np.maximum(r[i], r[i - 1] if i > 0 else r[i])
         drop = np.clip(y_wide - rows, 0.0, None)
-        r = r + (cfg.flare * drop)[:, None]
+        r = r + (flare * drop)[:, None]
     # smooth around and along, never below what the body needs
     for _ in range(3):
         r = (np.roll(r, 1, 1) + 2 * r + np.roll(r, -1, 1)) / 4
@@ -242,7 +257,7 @@ def _ring_garment(body: BodyModel, cfg: GarmentConfig) -> tuple[np.ndarray, np.n
     pin[row_of < 2] = 1.0  # top band
     y = v[:, 1]
     band = 1.0 - np.clip((y_waist - 0.01 - y) / 0.06, 0.0, 1.0)
-    if cfg.outfit == "dress":
+    if cfg.outfit in ("dress", "gown"):
         # fit and flare: the bodice and the hips are fitted (they follow the body); the skirt
         # swings freely below the widest level of the hips, the pinning fading over 6 cm
         hips = np.clip(1.0 - (y_wide - y) / 0.06, 0.0, 1.0)
@@ -492,7 +507,7 @@ def make_garment(body: BodyModel, config: GarmentConfig | None = None) -> Garmen
         raise FiteError("garment resolution out of range", field="resolution",
                         expected="an edge length in metres in [0.004, 0.2]",
                         found=str(cfg.resolution))
-    if cfg.outfit in ("dress", "skirt"):
+    if cfg.outfit in RING_OUTFITS:
         v, tris, quads, pin, hem = _ring_garment(body, cfg)
     else:
         v, tris, pin, hem = _offset_garment(body, cfg)

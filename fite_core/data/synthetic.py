@@ -44,9 +44,11 @@ CONFIG_FILE = "synth.toml"
 TIMING_FILE = "synth_timing.toml"
 # physical checks of subject_stats
 MAX_DISTANCE_M = 0.3
+#: the long gown's hem stands 30-50 cm off the legs by design
+MAX_DISTANCE_BY_OUTFIT_M = {"gown": 0.9}
 MAX_INSIDE_FRACTION = 0.02
 MIN_HEM_MOTION_M = 0.02
-SWINGING_OUTFITS = ("dress",)  # outfits whose hem must swing (hem_walk_ok)
+SWINGING_OUTFITS = ("dress", "gown")  # outfits whose hem must swing (hem_walk_ok)
 SNUG_OUTFITS = ("tight",)  # close-fitting outfits must stay on the body (snug_ok)
 MAX_SNUG_DISTANCE_M = 0.1  # a limb out of its sleeve measured 0.2
 
@@ -300,7 +302,8 @@ def subject_stats(root: str | Path) -> dict:
         "inside_vertex_fraction": round(inside_v / max(total_v, 1), 5),
         "hem_motion": hem_motion, "garment_motion": garment_motion,
     }
-    checks = {"max_distance_ok": max_d < MAX_DISTANCE_M,
+    bound = MAX_DISTANCE_BY_OUTFIT_M.get(subj.info.outfit, MAX_DISTANCE_M)
+    checks = {"max_distance_ok": max_d < bound,
               "inside_ok": inside_frac < MAX_INSIDE_FRACTION}
     if subj.info.outfit in SNUG_OUTFITS:
         checks["snug_ok"] = max_d < MAX_SNUG_DISTANCE_M

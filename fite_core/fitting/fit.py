@@ -76,7 +76,7 @@ LEG_VARIANTS: tuple[tuple[float, float, float], ...] = (
 )
 #: arm variants: (lowered from the T-pose, swung forward, elbow bent), degrees
 ARM_VARIANTS: tuple[tuple[float, float, float], ...] = (
-    (80, 0, 0), (55, 0, 0), (25, 0, 0), (-40, 0, 0), (60, 50, 0), (10, 80, 0),
+    (80, 0, 0), (55, 0, 0), (25, 0, 0), (0, 0, 0), (-40, 0, 0), (60, 50, 0), (10, 80, 0),
     (75, 0, 60), (45, 30, 90),
 )
 #: vertices (by their dominant joint) kept out of the trunk: upper arms to hands

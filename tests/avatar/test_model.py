@@ -52,3 +52,25 @@ def test_missing_run_folder_and_checkpoint_are_named(tmp_path, tiny_avatar):
     (tmp_path / "empty").mkdir()
     with pytest.raises(FiteError, match="no checkpoint in the run folder"):
         Avatar.load(tmp_path / "empty")
+
+
+def test_more_points_than_the_model_has_are_sampled_on_the_template(tiny_avatar):
+    """A budget above the model's points keeps the model points and adds samples of the
+    kept mesh faces, with features carried over by kNN: the new points lie near the
+    model's posed points, the same on every call, and beyond the cap is an error."""
+    av = Avatar.load(tiny_avatar.run)
+    poses = np.random.default_rng(5).normal(0, 0.2, (2, 72))
+    transl = np.zeros((2, 3))
+    base, _ = av.pose(poses, transl)
+    n = 3 * av.num_points
+    dense, normals = av.pose(poses, transl, points=n)
+    assert dense.shape == normals.shape == (2, n, 3)
+    np.testing.assert_allclose(dense[:, : av.num_points], base, atol=1e-5)
+    from scipy.spatial import cKDTree
+
+    gap = cKDTree(base[0]).query(dense[0, av.num_points:])[0]
+    spacing = cKDTree(base[0]).query(base[0], k=2)[0][:, 1]
+    assert np.median(gap) < 2 * np.median(spacing)  # on the surface, not scattered
+    assert np.array_equal(av.pose(poses, transl, points=n)[0], dense)
+    with pytest.raises(FiteError, match="points"):
+        av.pose(poses, transl, points=10**7)

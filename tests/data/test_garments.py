@@ -67,6 +67,20 @@ def test_dress_is_long_and_flared(body):
     assert len(g.quads) > 0 and len(g.faces) == 2 * len(g.quads)
 
 
+def test_gown_reaches_the_ankles_and_its_hem_stands_off_the_legs(body):
+    from scipy.spatial import cKDTree
+
+    g = make_garment(body, GarmentConfig(outfit="gown", resolution=0.04))
+    joints = canonical_joints(body)
+    ankle_y = joints[[7, 8], 1].mean()
+    assert g.vertices[:, 1].min() < ankle_y + 0.03  # ankle length
+    assert g.pin[g.hem].max() == 0.0  # the skirt swings
+    gap = cKDTree(body_in_canonical_pose(body)).query(g.vertices[g.hem])[0]
+    assert gap.min() > 0.3  # 30 cm off the legs everywhere, standing
+    dress = make_garment(body, GarmentConfig(outfit="dress", resolution=0.04))
+    assert g.vertices[:, 1].min() < dress.vertices[:, 1].min() - 0.2
+
+
 def test_stand_in_body_is_closed_and_outward(body):
     cv, joints = body_in_canonical_pose(body), canonical_joints(body)
     assert _edge_face_counts(body.faces).min() == 2

@@ -57,7 +57,8 @@ def test_inside_grid_of_a_mesh_and_of_points():
     pts = InsideGrid.of_points(v, n, point_areas(v), cell=0.05)
     np.testing.assert_allclose(pts.query(q).numpy(), w, atol=0.1)
     area = point_areas(v).sum()
-    assert area == pytest.approx(4 * math.pi * 0.25, rel=0.5)  # an estimate: only relative sizes matter
+    # an estimate: only relative sizes matter
+    assert area == pytest.approx(4 * math.pi * 0.25, rel=0.5)
     qq = q[:2].clone().requires_grad_(True)
     grid.query(qq).sum().backward()
     assert torch.isfinite(qq.grad).all()
