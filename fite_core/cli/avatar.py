@@ -51,6 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--split", default="test", choices=("train", "test"))
     ev.add_argument("--which", default="0", help="subject of the run (index or name)")
     ev.add_argument("--max-frames", type=int, default=None)
+    ev.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "auto"),
+                    help="the networks' precision at inference")
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(func=cmd_eval)
 
@@ -154,7 +156,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     which: int | str = int(args.which) if args.which.isdigit() else args.which
     rep = evaluate_avatar(args.run, args.subject, args.split, subject=which,
-                          max_frames=args.max_frames)
+                          max_frames=args.max_frames, precision=args.precision)
     if args.json:
         print_json(rep)
     else:

@@ -15,15 +15,16 @@ from fite_core.data.subject import load_subject_frames
 
 def evaluate_avatar(run: str | Path, subject_dir: str | Path, split: str = "test",
                     subject: int | str = 0, device: str | torch.device | None = None,
-                    max_frames: int | None = None) -> dict[str, Any]:
+                    max_frames: int | None = None, precision: str = "fp32") -> dict[str, Any]:
     """Point metrics (:func:`fite_core.eval.metrics.point_metrics`) of FITE and of the LBS-posed
     template alone on a subject's ``split``, averaged over frames; and of the
     template-topology mesh: ``mesh`` on 200k surface samples (docs/design.md §10),
-    ``mesh_equal_samples`` on as many samples as the avatar has points."""
+    ``mesh_equal_samples`` on as many samples as the avatar has points. ``precision``: the
+    networks' (``fp32``, ``bf16``, ``auto``)."""
     from fite_core.avatar.model import Avatar
     from fite_core.eval.metrics import mesh_point_metrics, point_metrics
 
-    av = Avatar.load(run, subject=subject, device=device)
+    av = Avatar.load(run, subject=subject, device=device, precision=precision)
     data = load_subject_frames(subject_dir, split)
     n = data.num_frames if max_frames is None else min(max_frames, data.num_frames)
     fite, base, mesh, mesh_few = [], [], [], []

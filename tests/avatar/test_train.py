@@ -57,3 +57,18 @@ def test_resume_equals_uninterrupted_run(tiny_avatar, tmp_path):
     with pytest.raises(FiteError, match="another configuration"):
         train_avatar([t.subject], [t.template], out, profile_config("tiny", seed=3),
                      progress=False)
+
+
+def test_training_in_bfloat16_runs_and_stays_near_float32(tiny_avatar, tmp_path):
+    """``precision = "bf16"``: the networks train under autocast, the losses in float32; the
+    run records its precision and ends near the float32 run's loss."""
+    import dataclasses
+
+    from fite_core.fileio import read_toml
+
+    t = tiny_avatar
+    cfg = dataclasses.replace(t.config, precision="bf16")
+    rec = train_avatar([t.subject], [t.template], tmp_path / "bf16", cfg, progress=False)
+    assert read_toml(tmp_path / "bf16" / "config.toml")["precision"] == "bf16"
+    ref = RunFolder(t.run).records()[-2]["loss"]
+    assert np.isfinite(rec["loss"]) and abs(rec["loss"] - ref) < 0.25 * abs(ref)
