@@ -145,7 +145,7 @@ class ScanFitConfig:
     scan_points: int = 12000
     coarse_points: int = 3000
     body_points: int = 2000
-    yaw_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
+    yaw_deg: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
     arms: tuple[str, ...] = ("A",)
     align_rigid_steps: int = 40
     align_pose_steps: int = 60

@@ -25,7 +25,7 @@ from fite_core.fitting.inside import InsideGrid, point_areas
 from fite_core.geometry.ply import write_ply
 from tests.helpers import sphere_mesh
 
-#: a fit small enough for the test suite (the defaults take about a minute per scan)
+#: a fit small enough for the test suite (the defaults take 1-2 minutes per scan)
 SMALL = dict(scan_points=2500, coarse_points=1200, body_points=1500, yaw_deg=(0.0, 180.0),
              arms=("A",), align_rigid_steps=15, align_pose_steps=25, coarse_steps=60,
              fine_steps=40, limb_steps=10, height_steps=10)
