@@ -529,3 +529,20 @@ def evaluated_vertices(obj) -> np.ndarray:
     world = np.array(evaluated.matrix_world, dtype=np.float64)
     pts = co.reshape(-1, 3).astype(np.float64) @ world[:3, :3].T + world[:3, 3]
     return z_up_to_y_up(pts)
+
+
+#: a `fite scan fit --config` file small enough for the test suite (about 5 s per fit on
+#: one thread): the CLI and the Blender Scan panel tests share it
+SMALL_FIT_TOML = """[config]
+scan_points = 1500
+coarse_points = 800
+body_points = 800
+yaw_deg = [0.0, 180.0]
+arms = ["A"]
+align_rigid_steps = 8
+align_pose_steps = 8
+coarse_steps = 10
+fine_steps = 8
+limb_steps = 3
+height_steps = 3
+"""

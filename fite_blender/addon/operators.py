@@ -144,6 +144,35 @@ class Reporting:
             return {"CANCELLED"}
 
 
+class ModalJob:
+    """Mixin of the operators that run a job from ``invoke`` under a window timer:
+    :meth:`start_job` makes the job (``make()``), reports bad input, and starts the
+    progress bar (to ``total(job)``) and a timer every ``interval`` seconds;
+    :meth:`stop_job` ends both."""
+
+    _timer: Any = None
+
+    def start_job(self, context, make: Any, total: Any, interval: float) -> set:
+        try:
+            require_packages(list(self.requires))
+            self._job = make()
+        except (fite_error_class(), ImportError, ValueError, OSError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        wm = context.window_manager
+        wm.progress_begin(0, total(self._job))
+        self._timer = wm.event_timer_add(interval, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def stop_job(self, context) -> None:
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+
+
 # ---------------------------------------------------------------- motion
 
 
@@ -312,7 +341,7 @@ def _active_avatar(context: Any, name: str = "") -> Any:
     return obj
 
 
-class FITE_OT_bake(Reporting, bpy.types.Operator):
+class FITE_OT_bake(Reporting, ModalJob, bpy.types.Operator):
     """Bake the avatar over the scene frame range to a PC2 cache (Esc cancels)"""
 
     bl_idname = "fite.bake"
@@ -328,7 +357,6 @@ class FITE_OT_bake(Reporting, bpy.types.Operator):
     alembic: BoolProperty(name="Alembic", default=False)
 
     _job = None
-    _timer = None
 
     def _make_job(self, context):
         from .bake import BakeJob, BakeSettings
@@ -362,24 +390,11 @@ class FITE_OT_bake(Reporting, bpy.types.Operator):
     def invoke(self, context, event):
         if bpy.app.background:
             return self.execute(context)
-        try:
-            require_packages(list(self.requires))
-            self._job = self._make_job(context)
-        except (fite_error_class(), ImportError, ValueError, OSError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        wm = context.window_manager
-        wm.progress_begin(0, self._job.total)
-        self._timer = wm.event_timer_add(0.001, window=context.window)
-        wm.modal_handler_add(self)
-        return {"RUNNING_MODAL"}
+        return self.start_job(context, lambda: self._make_job(context),
+                              lambda job: job.total, 0.001)
 
     def _stop(self, context):
-        wm = context.window_manager
-        if self._timer is not None:
-            wm.event_timer_remove(self._timer)
-            self._timer = None
-        wm.progress_end()
+        self.stop_job(context)
 
     def modal(self, context, event):
         if event.type == "ESC":

@@ -54,10 +54,10 @@ from .armature import apply_pose, build_body_rig, read_pose, reshape_rig
 from .bake import absolute_folder
 from .operators import (
     PATH_OPTIONS,
+    ModalJob,
     Reporting,
     fite_error_class,
     last_progress_line,
-    require_packages,
     subprocess_env,
 )
 from .preferences import runtime
@@ -640,6 +640,7 @@ def write_subject(context: Any, directory: str) -> tuple[Path, bool]:
     the folder); returns ``(folder, whether an earlier fit was replaced)``. A folder holding
     anything but an earlier fit is refused; so is a ``//`` folder on an unsaved file."""
     from fite_core.data.subject import SUBJECT_FILE, read_subject_info, write_subject_info
+    from fite_core.fileio import atomic_folder
     from fite_core.fitting.export import FIT_FILE, check_output_folder
 
     s = settings(context)
@@ -659,22 +660,10 @@ def write_subject(context: Any, directory: str) -> tuple[Path, bool]:
         raise ValueError(f"{dest}: choose a folder outside the scratch fit")
     check_output_folder(dest)
     replaced = dest.is_dir() and any(dest.iterdir())
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}-", dir=dest.parent))
-    try:
+    with atomic_folder(dest) as tmp:
         shutil.copytree(src, tmp, dirs_exist_ok=True)
         info = read_subject_info(tmp)
         write_subject_info(tmp, dataclasses.replace(info, name=dest.name))
-        old = None
-        if dest.exists():
-            old = dest.with_name(f".{dest.name}-old-{tmp.name[-8:]}")
-            dest.rename(old)
-        tmp.rename(dest)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return dest, replaced
 
 
@@ -688,7 +677,7 @@ def _redraw(context: Any) -> None:
             area.tag_redraw()
 
 
-class _FitOperator(Reporting):
+class _FitOperator(Reporting, ModalJob):
     """Fit Body and Refit: a modal operator polling the subprocess (Esc cancels); a script
     or background mode (``execute``) waits for it."""
 
@@ -697,7 +686,6 @@ class _FitOperator(Reporting):
     refit = False
 
     _job = None
-    _timer = None
 
     def _done(self, context, job):
         info = finish_fit(context, job)
@@ -726,24 +714,11 @@ class _FitOperator(Reporting):
     def invoke(self, context, event):
         if bpy.app.background:
             return self.execute(context)
-        try:
-            require_packages(list(self.requires))
-            self._job = start_fit(context, self.refit)
-        except (fite_error_class(), ImportError, ValueError, OSError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        wm = context.window_manager
-        wm.progress_begin(0.0, 1.0)
-        self._timer = wm.event_timer_add(0.25, window=context.window)
-        wm.modal_handler_add(self)
-        return {"RUNNING_MODAL"}
+        return self.start_job(context, lambda: start_fit(context, self.refit),
+                              lambda job: 1.0, 0.25)
 
     def _stop(self, context):
-        wm = context.window_manager
-        if self._timer is not None:
-            wm.event_timer_remove(self._timer)
-            self._timer = None
-        wm.progress_end()
+        self.stop_job(context)
         if getattr(context, "workspace", None) is not None:
             context.workspace.status_text_set(None)
         _redraw(context)

@@ -18,8 +18,6 @@ A point-cloud scan has no surface to train stage one on: its fit is written (``f
 from __future__ import annotations
 
 import dataclasses
-import shutil
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -35,7 +33,13 @@ from fite_core.data.subject import (
     write_subject_info,
 )
 from fite_core.errors import FiteError
-from fite_core.fileio import config_to_dict, load_npz, save_npz_atomic, write_toml
+from fite_core.fileio import (
+    atomic_folder,
+    config_to_dict,
+    load_npz,
+    save_npz_atomic,
+    write_toml,
+)
 from fite_core.fitting.fit import FitResult, FitStart, ScanTarget
 from fite_core.geometry.ply import write_ply
 
@@ -68,20 +72,8 @@ def write_fit(result: FitResult, scans: Sequence[Scan], targets: Sequence[ScanTa
     """
     out = Path(out)
     check_output_folder(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
-    try:
+    with atomic_folder(out) as tmp:
         _write_into(tmp, result, scans, targets, out.name, body_spec)
-        old = None
-        if out.exists():
-            old = out.with_name(f".{out.name}-old-{tmp.name[-8:]}")
-            out.rename(old)
-        tmp.rename(out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 

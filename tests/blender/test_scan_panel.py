@@ -13,24 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.helpers import SMALL_FIT_TOML
+
 bpy = pytest.importorskip("bpy")
 
 pytestmark = pytest.mark.bpy
-
-# tests/cli/test_scan.py's small configuration: about 5 s per fit on one thread
-FIT_CONFIG = """[config]
-scan_points = 1500
-coarse_points = 800
-body_points = 800
-yaw_deg = [0.0, 180.0]
-arms = ["A"]
-align_rigid_steps = 8
-align_pose_steps = 8
-coarse_steps = 10
-fine_steps = 8
-limb_steps = 3
-height_steps = 3
-"""
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +36,7 @@ def env(tmp_path_factory, open_body):
     pose[3 * 16 + 2], pose[3 * 17 + 2] = -0.6, 0.6  # arms lowered
     verts = pose_body(body, pose[None]).vertices[0].numpy()
     write_ply(tmp / "person.ply", y_up_to_z_up(verts).astype(np.float32), body.faces)
-    (tmp / "fit.toml").write_text(FIT_CONFIG)
+    (tmp / "fit.toml").write_text(SMALL_FIT_TOML)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     addon.register()
     assert bpy.ops.wm.ply_import(filepath=str(tmp / "person.ply")) == {"FINISHED"}
@@ -270,7 +257,7 @@ class _Modal:
 
     def __init__(self, mod, job):
         self._job, self._timer, self.refit, self.reports = job, None, False, []
-        for name in ("modal", "_stop", "_done"):
+        for name in ("modal", "_stop", "stop_job", "_done"):
             setattr(self, name, getattr(mod._FitOperator, name).__get__(self))
 
     def report(self, kind, text):

@@ -6,7 +6,7 @@ import trimesh
 
 from fite_core.geometry.axes import y_up_to_z_up
 from fite_core.geometry.ply import write_ply
-from tests.helpers import cli_error, cli_json, procedural_body
+from tests.helpers import SMALL_FIT_TOML, cli_error, cli_json, procedural_body
 
 
 @pytest.fixture(scope="module")
@@ -66,21 +66,6 @@ def test_scan_info_bad_scan(tmp_path, capsys):
 
 # ---------------------------------------------------------------- fite scan fit
 
-FIT_CONFIG = """[config]
-scan_points = 1500
-coarse_points = 800
-body_points = 800
-yaw_deg = [0.0, 180.0]
-arms = ["A"]
-align_rigid_steps = 8
-align_pose_steps = 8
-coarse_steps = 10
-fine_steps = 8
-limb_steps = 3
-height_steps = 3
-"""
-
-
 @pytest.fixture(scope="module")
 def fitted(tmp_path_factory):
     """``fite scan fit`` of two scans (the shaped open body, posed, in centimetres with Z
@@ -101,7 +86,7 @@ def fitted(tmp_path_factory):
         v = pose_body(body, pose[None]).vertices[0].numpy().astype(np.float64)
         scans.append(root / f"scan{i}.obj")
         trimesh.Trimesh(y_up_to_z_up(v) * 100.0, body.faces, process=False).export(scans[-1])
-    (root / "fit.toml").write_text(FIT_CONFIG)
+    (root / "fit.toml").write_text(SMALL_FIT_TOML)
     out = root / "me"
     res = subprocess.run([sys.executable, "-m", "fite_core.cli", "scan", "fit", *map(str, scans),
                           "--out", str(out), "--config", str(root / "fit.toml"), "--json"],
