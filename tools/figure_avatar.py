@@ -14,17 +14,48 @@ from pathlib import Path
 
 import numpy as np
 
+LIGHT = np.array([0.3, 0.5, 1.0]) / np.linalg.norm([0.3, 0.5, 1.0])
+
+
+def draw_panel(fig, rows: int, cols: int, index: int, title: str, centre: np.ndarray,
+               points: np.ndarray | None = None, normals: np.ndarray | None = None,
+               mesh: tuple[np.ndarray, np.ndarray] | None = None, colour: str = "gray",
+               half: float = 0.9) -> None:
+    """One front view (body Y up): shaded points ``[N, 3]`` with ``normals`` or a shaded mesh
+    ``(vertices, faces)``, around ``centre``, in subplot ``index`` of ``rows x cols``."""
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    from fite_core.geometry.mesh import face_normals
+
+    ax = fig.add_subplot(rows, cols, index, projection="3d")
+    cmap = plt.get_cmap(colour)
+    if points is not None:
+        shade = 0.35 + 0.65 * np.clip(normals @ LIGHT, 0, 1)
+        ax.scatter(points[:, 0], -points[:, 2], points[:, 1], s=0.6, c=shade, cmap=cmap,
+                   vmin=0, vmax=1, linewidths=0)
+    if mesh is not None:
+        mv, faces = mesh
+        tri = mv[faces][:, :, [0, 2, 1]] * np.array([1, -1, 1])
+        shade = 0.35 + 0.65 * np.clip(face_normals(mv, faces) @ LIGHT, 0, 1)
+        ax.add_collection3d(Poly3DCollection(tri, facecolors=cmap(shade), linewidths=0))
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(-centre[2] - half, -centre[2] + half)
+    ax.set_zlim(centre[1] - half, centre[1] + half)
+    ax.view_init(elev=5, azim=-90)
+    ax.set_box_aspect((1, 1, 1), zoom=1.9)
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=9)
+
 
 def main() -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     from fite_core.avatar.model import Avatar
     from fite_core.data.subject import load_subject_frames
-    from fite_core.geometry.mesh import face_normals
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--avatar", required=True, type=Path)
@@ -37,33 +68,17 @@ def main() -> None:
     data = load_subject_frames(args.subject, args.split)
     frames = [int(f) for f in args.frames.split(",")]
     fig = plt.figure(figsize=(2.4 * len(frames) * 3, 4.8))
-    light = np.array([0.3, 0.5, 1.0]) / np.linalg.norm([0.3, 0.5, 1.0])
     for c, i in enumerate(frames):
         pose, transl = data.poses[i:i + 1], data.transl[i:i + 1]
         pts, nrm = av.pose(pose, transl)
         mv = av.pose_mesh(pose, transl)[0]
-        faces = av.mesh_faces
         centre = data.points[i].mean(0)
-        panels = [("scan", data.points[i], data.normals[i]), ("FITE points", pts[0], nrm[0]),
-                  ("mesh output", None, None)]
-        for r, (title, p, n) in enumerate(panels):
-            ax = fig.add_subplot(1, 3 * len(frames), 3 * c + r + 1, projection="3d")
-            if p is not None:
-                shade = 0.35 + 0.65 * np.clip(n @ light, 0, 1)
-                ax.scatter(p[:, 0], -p[:, 2], p[:, 1], s=0.6, c=shade, cmap="gray", vmin=0,
-                           vmax=1, linewidths=0)
-            else:
-                tri = mv[faces][:, :, [0, 2, 1]] * np.array([1, -1, 1])
-                shade = 0.35 + 0.65 * np.clip(face_normals(mv, faces) @ light, 0, 1)
-                ax.add_collection3d(Poly3DCollection(tri, facecolors=plt.cm.gray(shade),
-                                                     linewidths=0))
-            ax.set_xlim(centre[0] - 0.9, centre[0] + 0.9)
-            ax.set_ylim(-centre[2] - 0.9, -centre[2] + 0.9)
-            ax.set_zlim(centre[1] - 0.9, centre[1] + 0.9)
-            ax.view_init(elev=5, azim=-90)
-            ax.set_box_aspect((1, 1, 1), zoom=1.9)
-            ax.set_axis_off()
-            ax.set_title(f"{title}, frame {i}", fontsize=9)
+        cols = 3 * len(frames)
+        draw_panel(fig, 1, cols, 3 * c + 1, f"scan, frame {i}", centre, data.points[i],
+                   data.normals[i])
+        draw_panel(fig, 1, cols, 3 * c + 2, f"FITE points, frame {i}", centre, pts[0], nrm[0])
+        draw_panel(fig, 1, cols, 3 * c + 3, f"mesh output, frame {i}", centre,
+                   mesh=(mv, av.mesh_faces))
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.95, wspace=0)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=110, bbox_inches="tight")

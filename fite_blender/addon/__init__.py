@@ -18,8 +18,8 @@ import importlib
 from types import ModuleType
 
 # Modules holding Blender classes, in registration order (unregistered in reverse).
-_CLASS_MODULES: tuple[str, ...] = ("preferences", "operators", "scan", "avatar_object",
-                                   "panels")
+_CLASS_MODULES: tuple[str, ...] = ("preferences", "operators", "scan", "scan_avatar",
+                                   "avatar_object", "panels")
 
 
 def _modules() -> list[ModuleType]:

@@ -16,7 +16,9 @@ of the frames it finished. Background mode loops directly.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +47,7 @@ class BakeSettings:
     name: str = "FITE Baked"
     ply: bool = False
     alembic: bool = False
+    usd: bool = False
 
 
 @dataclasses.dataclass
@@ -60,6 +63,7 @@ class BakeResult:
     ply_dir: str = ""
     alembic: str = ""
     cancelled: bool = False
+    usd: str = ""
 
 
 def absolute_folder(directory: str, what: str = "bake folder") -> Path:
@@ -119,6 +123,7 @@ class BakeJob:
         self.pc2_path = self.directory / f"{stem}.pc2"
         self.ply_dir = self.directory / f"{stem}_ply"
         self.abc_path = self.directory / f"{stem}.abc"
+        self.usd_path = self.directory / f"{stem}.usdc"
         self._writer: Any = None
         self._first: tuple[np.ndarray, np.ndarray | None] | None = None
 
@@ -174,9 +179,13 @@ class BakeJob:
         if self.settings.alembic:
             export_alembic(baked, str(self.abc_path), self.settings.frame_start, end)
             abc = str(self.abc_path)
+        usd = ""
+        if self.settings.usd:
+            export_usd(baked, str(self.usd_path), self.settings.frame_start, end)
+            usd = str(self.usd_path)
         self.scene.frame_set(self.frame_before)
         return BakeResult(baked.name, str(self.pc2_path), self.done, len(self._first[0]),
-                          str(self.ply_dir) if self.settings.ply else "", abc, cancelled)
+                          str(self.ply_dir) if self.settings.ply else "", abc, cancelled, usd)
 
     def _baked_copy(self) -> Any:
         assert self._first is not None
@@ -216,12 +225,11 @@ class BakeJob:
         return obj
 
 
-def export_alembic(obj: Any, path: str, frame_start: int, frame_end: int) -> None:
-    """Export ``obj`` alone to an Alembic file: its cached vertices, frame by frame.
-
-    The points modifier turns a points avatar into a point cloud, which Blender's Alembic
-    exporter does not write (it warned "Bounding box is null!" and wrote no vertex); it is
-    switched off for the export, so the file holds the vertices themselves."""
+@contextlib.contextmanager
+def _alone_as_vertices(obj: Any) -> Iterator[None]:
+    """``obj`` the only selected and the active object, its points modifier off (a points
+    avatar then exports its cached vertices, not a point cloud the exporters skip); the
+    selection and the modifier come back afterwards."""
     view_layer = bpy.context.view_layer
     selected = [o for o in view_layer.objects if o.select_get()]
     active = view_layer.objects.active
@@ -234,8 +242,7 @@ def export_alembic(obj: Any, path: str, frame_start: int, frame_end: int) -> Non
     for m in points:
         m.show_viewport = m.show_render = False
     try:
-        bpy.ops.wm.alembic_export(filepath=path, start=frame_start, end=frame_end,
-                                  selected=True, export_hair=False, export_particles=False)
+        yield
     finally:
         for m, (viewport, render) in zip(points, shown, strict=True):
             m.show_viewport, m.show_render = viewport, render
@@ -243,3 +250,27 @@ def export_alembic(obj: Any, path: str, frame_start: int, frame_end: int) -> Non
         for o in selected:
             o.select_set(True)
         view_layer.objects.active = active
+
+
+def export_alembic(obj: Any, path: str, frame_start: int, frame_end: int) -> None:
+    """Export ``obj`` alone to an Alembic file: its cached vertices, frame by frame.
+
+    Blender's Alembic exporter writes no vertex of a point cloud (it warned "Bounding box is
+    null!"), so the points modifier is off for the export (:func:`_alone_as_vertices`)."""
+    with _alone_as_vertices(obj):
+        bpy.ops.wm.alembic_export(filepath=path, start=frame_start, end=frame_end,
+                                  selected=True, export_hair=False, export_particles=False)
+
+
+def export_usd(obj: Any, path: str, frame_start: int, frame_end: int) -> None:
+    """Export ``obj`` alone to a USD file (``.usdc``): its cached vertices as time samples
+    over ``frame_start..frame_end``, through Blender's own exporter."""
+    scene = bpy.context.scene
+    span = scene.frame_start, scene.frame_end
+    scene.frame_start, scene.frame_end = frame_start, frame_end
+    try:
+        with _alone_as_vertices(obj):
+            bpy.ops.wm.usd_export(filepath=path, selected_objects_only=True,
+                                  export_animation=True, export_materials=False)
+    finally:
+        scene.frame_start, scene.frame_end = span

@@ -72,6 +72,7 @@ class FiteSceneSettings(bpy.types.PropertyGroup):
                              options=PATH_OPTIONS)
     bake_ply: BoolProperty(name="PLY per Frame", default=False)
     bake_alembic: BoolProperty(name="Alembic", default=False)
+    bake_usd: BoolProperty(name="USD", default=False)
     train_kind: EnumProperty(name="Stage", default="AVATAR", items=[
         ("TEMPLATE", "Template", "stage one: the implicit template (fite template train)"),
         ("AVATAR", "Avatar", "stage two: the point avatar (fite avatar train)")])
@@ -355,6 +356,7 @@ class FITE_OT_bake(Reporting, ModalJob, bpy.types.Operator):
     name: StringProperty(name="Name", default="")
     ply: BoolProperty(name="PLY per Frame", default=False)
     alembic: BoolProperty(name="Alembic", default=False)
+    usd: BoolProperty(name="USD", default=False)
 
     _job = None
 
@@ -367,7 +369,8 @@ class FITE_OT_bake(Reporting, ModalJob, bpy.types.Operator):
         start = self.frame_start if self.frame_start >= 0 else scene.frame_start
         end = self.frame_end if self.frame_end >= 0 else scene.frame_end
         settings = BakeSettings(start, end, self.directory or s.bake_dir,
-                                self.name or f"{obj.name} Baked", self.ply, self.alembic)
+                                self.name or f"{obj.name} Baked", self.ply, self.alembic,
+                                self.usd)
         return BakeJob(context, obj, settings)
 
     def _done(self, context, job):
@@ -523,6 +526,21 @@ def set_image(name: str, rgba: np.ndarray) -> Any:
     return img
 
 
+def failure_message(console: Path, returncode: int | None, command: str) -> str:
+    """Why a ``fite`` subprocess failed: the last ``fite: error:`` line of its ``console``
+    log (the message alone), else its last line that is not a progress bar."""
+    try:
+        text = console.read_text("utf-8", "replace").replace("\r", "\n")
+    except OSError:
+        text = ""
+    lines = [ln.strip() for ln in text.split("\n") if ln.strip()]
+    for ln in reversed(lines):
+        if ln.startswith("fite: error:"):
+            return ln[len("fite: error:"):].strip()
+    last = next((ln for ln in reversed(lines) if "%|" not in ln), "")
+    return f"{command} failed (exit {returncode})" + (f": {last}" if last else "")
+
+
 def last_progress_line(path: Path, tail: int = 4096) -> str:
     """The last progress-bar line of a training subprocess's console log (the stage it is
     in and how far, e.g. "template: samples + correspondences: 40%| 4/10"), or ""."""
@@ -571,16 +589,21 @@ def poll_training() -> float | None:
     return None
 
 
+def stop_process(process: subprocess.Popen, timeout: float = 10.0) -> None:
+    """Terminate a subprocess, killing it if it has not ended after ``timeout`` seconds."""
+    process.terminate()
+    try:
+        process.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
 def cancel_training() -> bool:
     job = runtime().training
     if job is None or job.process.poll() is not None:
         return False
-    job.process.terminate()
-    try:
-        job.process.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        job.process.kill()
-        job.process.wait()
+    stop_process(job.process)
     return True
 
 

@@ -10,7 +10,7 @@ from typing import Any
 
 import bpy
 
-from . import avatar_object, scan
+from . import avatar_object, scan, scan_avatar
 from .preferences import missing_dependencies
 
 
@@ -94,8 +94,10 @@ class FITE_PT_bake(_FitePanel, bpy.types.Panel):
         row = layout.row()
         row.prop(s, "bake_ply")
         row.prop(s, "bake_alembic")
+        row.prop(s, "bake_usd")
         op = layout.operator("fite.bake", icon="RENDER_ANIMATION")
-        op.ply, op.alembic, op.directory = s.bake_ply, s.bake_alembic, s.bake_dir
+        op.ply, op.alembic, op.usd = s.bake_ply, s.bake_alembic, s.bake_usd
+        op.directory = s.bake_dir
         last = getattr(context.window_manager, "fite_last_bake", "")
         if last:
             layout.label(text="Last bake: " + last[:80])
@@ -147,6 +149,24 @@ class FITE_PT_scan(_FitePanel, bpy.types.Panel):
         row.operator("fite.scan_refit", icon="FILE_REFRESH")
         box.prop(s, "subject_out")
         box.operator("fite.scan_write_subject", icon="EXPORT")
+        box = layout.box()
+        box.label(text="Avatar from this scan", icon="OUTLINER_OB_POINTCLOUD")
+        _missing_box(box, scan_avatar.AVATAR_REQUIRES)
+        box.prop(s, "avatar_out")
+        row = box.row()
+        row.prop(s, "avatar_profile")
+        row.prop(s, "avatar_points")
+        box.prop(s, "prior_dir")
+        making = scan_avatar.avatar_running()
+        row = box.row()
+        row.enabled = not making and not running
+        row.operator("fite.scan_avatar", icon="PLAY")
+        row = box.row()
+        row.enabled = making
+        row.operator("fite.scan_avatar_cancel", icon="CANCEL")
+        avatar_status = context.window_manager.fite_scan_avatar_status
+        if avatar_status.message:
+            box.label(text=avatar_status.message[:90])
 
 
 class FITE_PT_training(_FitePanel, bpy.types.Panel):

@@ -71,6 +71,7 @@ class Runtime:
     live: dict[str, Any] = dataclasses.field(default_factory=dict)
     training: Any = None
     scan: Any = None  # the Scan panel's fits (scan.ScanSession)
+    scan_avatar: Any = None  # the running Make Avatar (scan_avatar.ScanAvatarJob)
 
 
 _RUNTIME: list[Runtime] = []  # holds at most one Runtime, between register and unregister

@@ -43,6 +43,7 @@ import numpy as np
 from bpy.props import (
     BoolProperty,
     CollectionProperty,
+    EnumProperty,
     FloatProperty,
     IntProperty,
     PointerProperty,
@@ -56,8 +57,10 @@ from .operators import (
     PATH_OPTIONS,
     ModalJob,
     Reporting,
+    failure_message,
     fite_error_class,
     last_progress_line,
+    stop_process,
     subprocess_env,
 )
 from .preferences import runtime
@@ -131,6 +134,21 @@ class FiteScanSettings(bpy.types.PropertyGroup):
     result_dir: StringProperty(name="Last Fit", subtype="DIR_PATH",
                                description="the last fit's subject folder (scratch)")
     summary: StringProperty(name="Summary", description="the last fit's JSON line")
+    avatar_out: StringProperty(name="Avatar Folder", subtype="DIR_PATH",
+                               default="//fite_scan_avatar/", options=PATH_OPTIONS,
+                               description="where Make Avatar builds the avatar (a stopped "
+                                           "one there is resumed)")
+    avatar_profile: EnumProperty(
+        name="Quality", default="cpu",
+        items=[("tiny", "Draft", "seconds: a rough avatar to try the steps"),
+               ("cpu", "CPU", "minutes on a laptop CPU: the default"),
+               ("paper", "Paper", "the published sizes (hours without a GPU)")])
+    prior_dir: StringProperty(name="Prior", subtype="DIR_PATH", options=PATH_OPTIONS,
+                              description="a stage-two run trained on other subjects; empty "
+                                          "= the prior shipped with the extension")
+    avatar_points: IntProperty(name="Points", default=0, min=0, max=200_000,
+                               description="template points the avatar trains; 0 = the "
+                                           "prior's")
 
 
 class FiteScanStatus(bpy.types.PropertyGroup):
@@ -450,19 +468,10 @@ def update_status(context: Any, job: ScanFitJob) -> float:
 
 
 def error_message(job: ScanFitJob) -> str:
-    """What failed: the subprocess's last ``fite: error:`` line (the temporary PLY's path
-    replaced by the object's name), else its last line."""
-    rc = job.process.returncode
-    try:
-        text = job.console.read_text("utf-8", "replace").replace("\r", "\n")
-    except OSError:
-        text = ""
-    lines = [ln.strip() for ln in text.split("\n") if ln.strip()]
-    for ln in reversed(lines):
-        if ln.startswith("fite: error:"):
-            return ln[len("fite: error:"):].strip().replace(str(job.scan_ply), repr(job.scan))
-    last = next((ln for ln in reversed(lines) if "%|" not in ln), "")
-    return f"fite scan fit failed (exit {rc})" + (f": {last}" if last else "")
+    """What failed (:func:`.operators.failure_message`), the temporary PLY's path replaced by
+    the object's name."""
+    return failure_message(job.console, job.process.returncode, "fite scan fit").replace(
+        str(job.scan_ply), repr(job.scan))
 
 
 def cancel_fit() -> bool:
@@ -472,12 +481,7 @@ def cancel_fit() -> bool:
     job = sess.job if sess is not None else None
     if job is None or not job.running():
         return False
-    job.process.terminate()
-    try:
-        job.process.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        job.process.kill()
-        job.process.wait()
+    stop_process(job.process)
     job.cancelled = True
     job.close()
     shutil.rmtree(job.folder, ignore_errors=True)
@@ -677,45 +681,55 @@ def _redraw(context: Any) -> None:
             area.tag_redraw()
 
 
-class _FitOperator(Reporting, ModalJob):
-    """Fit Body and Refit: a modal operator polling the subprocess (Esc cancels); a script
-    or background mode (``execute``) waits for it."""
+class JobOperator(Reporting, ModalJob):
+    """An operator running a subprocess job: modal from the UI (a timer polls it, the status
+    bar shows its progress, Esc cancels), waiting for it in scripts and background mode
+    (``execute``). Subclasses give :meth:`job_start`, :meth:`job_update`, :meth:`job_cancel`,
+    :meth:`job_finish` and :meth:`job_status` (``cancel`` is Blender's own callback)."""
 
     bl_options = {"REGISTER"}
-    requires = FIT_REQUIRES
-    refit = False
+    #: what the status bar and the cancel warning call the job
+    what = "job"
+    cancelled_note = "the previous result is kept"
 
     _job = None
 
-    def _done(self, context, job):
-        info = finish_fit(context, job)
-        self.report({"INFO"}, f"{'refitted' if self.refit else 'fitted'} "
-                              f"{job.scan}: {summary_line(info)}")
-        if info["overlay_m"] > OVERLAY_TOLERANCE_M:
-            self.report({"WARNING"}, f"the fitted body lies {info['overlay_m'] * 100:.1f} cm "
-                                     "(median) from the fit's own fitted/ mesh")
-        return {"FINISHED"}
+    def job_start(self, context) -> Any:
+        raise NotImplementedError
+
+    def job_update(self, context, job) -> float:
+        """Progress into :meth:`job_status`; returns the fraction done."""
+        raise NotImplementedError
+
+    def job_cancel(self) -> bool:
+        raise NotImplementedError
+
+    def job_finish(self, context, job) -> set:
+        raise NotImplementedError
+
+    def job_status(self, context) -> Any:
+        """The window manager's status property group (``running``, ``message``)."""
+        raise NotImplementedError
 
     def _run(self, context):  # scripts and background mode: wait for the subprocess
-        job = start_fit(context, self.refit)
+        job = self.job_start(context)
         wm = context.window_manager
         wm.progress_begin(0.0, 1.0)
         try:
             while job.running():
                 time.sleep(0.1)
-                wm.progress_update(update_status(context, job))
+                wm.progress_update(self.job_update(context, job))
         except BaseException:
-            cancel_fit()
+            self.job_cancel()
             raise
         finally:
             wm.progress_end()
-        return self._done(context, job)
+        return self.job_finish(context, job)
 
     def invoke(self, context, event):
         if bpy.app.background:
             return self.execute(context)
-        return self.start_job(context, lambda: start_fit(context, self.refit),
-                              lambda job: 1.0, 0.25)
+        return self.start_job(context, lambda: self.job_start(context), lambda job: 1.0, 0.25)
 
     def _stop(self, context):
         self.stop_job(context)
@@ -726,27 +740,56 @@ class _FitOperator(Reporting, ModalJob):
     def modal(self, context, event):
         job = self._job
         if job.cancelled or (event.type == "ESC" and job.running()):
-            cancel_fit()
+            self.job_cancel()
             self._stop(context)
-            context.window_manager.fite_scan_status.running = False
-            context.window_manager.fite_scan_status.message = "cancelled"
-            self.report({"WARNING"}, "fit cancelled; the previous result is kept")
+            self.job_status(context).running = False
+            self.job_status(context).message = "cancelled"
+            self.report({"WARNING"}, f"{self.what} cancelled; {self.cancelled_note}")
             return {"CANCELLED"}
         if event.type not in ("TIMER", "ESC"):  # Esc after the end: take the result
             return {"PASS_THROUGH"}
         if job.running():
-            context.window_manager.progress_update(update_status(context, job))
+            context.window_manager.progress_update(self.job_update(context, job))
             if getattr(context, "workspace", None) is not None:
                 context.workspace.status_text_set(
-                    "FITE: " + context.window_manager.fite_scan_status.message + "  (Esc cancels)")
+                    "FITE: " + self.job_status(context).message + "  (Esc cancels)")
             _redraw(context)
             return {"RUNNING_MODAL"}
         self._stop(context)
         try:
-            return self._done(context, job)
+            return self.job_finish(context, job)
         except (fite_error_class(), ImportError, ValueError, OSError, RuntimeError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
+
+
+class _FitOperator(JobOperator):
+    """Fit Body and Refit."""
+
+    requires = FIT_REQUIRES
+    refit = False
+    what = "fit"
+
+    def job_start(self, context):
+        return start_fit(context, self.refit)
+
+    def job_update(self, context, job):
+        return update_status(context, job)
+
+    def job_cancel(self):
+        return cancel_fit()
+
+    def job_status(self, context):
+        return context.window_manager.fite_scan_status
+
+    def job_finish(self, context, job):
+        info = finish_fit(context, job)
+        self.report({"INFO"}, f"{'refitted' if self.refit else 'fitted'} "
+                              f"{job.scan}: {summary_line(info)}")
+        if info["overlay_m"] > OVERLAY_TOLERANCE_M:
+            self.report({"WARNING"}, f"the fitted body lies {info['overlay_m'] * 100:.1f} cm "
+                                     "(median) from the fit's own fitted/ mesh")
+        return {"FINISHED"}
 
 
 class FITE_OT_scan_fit(_FitOperator, bpy.types.Operator):
@@ -783,19 +826,34 @@ class FITE_OT_scan_refit(_FitOperator, bpy.types.Operator):
         return True
 
 
-class FITE_OT_scan_cancel(bpy.types.Operator):
+class CancelJobOperator(bpy.types.Operator):
+    """Stops a subprocess job: ``stop()`` (False when none runs), then the window manager's
+    status ``status_attr`` says ``cancelled``."""
+
+    status_attr = "fite_scan_status"
+    cancelled_text = "cancelled"
+    idle_text = "nothing is running"
+
+    @staticmethod
+    def stop() -> bool:
+        raise NotImplementedError
+
+    def execute(self, context):
+        if not self.stop():
+            self.report({"WARNING"}, self.idle_text)
+            return {"CANCELLED"}
+        status = getattr(context.window_manager, self.status_attr)
+        status.running, status.message = False, self.cancelled_text
+        return {"FINISHED"}
+
+
+class FITE_OT_scan_cancel(CancelJobOperator):
     """Stop the running fit (nothing of it is kept; the previous result stays)"""
 
     bl_idname = "fite.scan_cancel"
     bl_label = "Cancel Fit"
-
-    def execute(self, context):
-        if not cancel_fit():
-            self.report({"WARNING"}, "no fit is running")
-            return {"CANCELLED"}
-        status = context.window_manager.fite_scan_status
-        status.running, status.message = False, "cancelled"
-        return {"FINISHED"}
+    idle_text = "no fit is running"
+    stop = staticmethod(lambda: cancel_fit())
 
 
 class FITE_OT_scan_write_subject(Reporting, bpy.types.Operator):

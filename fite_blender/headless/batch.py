@@ -1,9 +1,17 @@
-"""Headless entry: build a scene (motion + avatar), save it, optionally render frames.
+"""Headless entry: build a scene (motion + avatar), bake it, save it, optionally render.
 
     python -m fite_blender.headless.batch --avatar RUN --motion FILE --out scene.blend \
-        [--render DIR --frames a:b] [--mode points|mesh] [--points N] [--body open]
+        [--format pc2,abc,usd,ply] [--live] [--render DIR --frames a:b] [--mode points|mesh]
+        [--points N] [--body open]
     blender -b -P fite_blender/headless/batch.py -- --avatar RUN --motion FILE --out scene.blend
     python -m fite_blender.headless.batch --avatar RUN --motion FILE --bench [--bench-frames N]
+
+By default the avatar is baked over the motion's frames (:class:`fite_blender.addon.bake.
+BakeJob`) into ``scene_cache/`` beside the ``.blend``: a PC2 cache on a Mesh Cache modifier
+(and, with ``--format``, Alembic and USD files and PLY frames); the live avatar is removed and every
+cache path is saved relative to the ``.blend``, so the folder can be moved and the file plays
+on a render node without this project, torch or the extension. ``--live`` keeps the live,
+handler-driven avatar instead (it needs the extension and fite_core wherever it is opened).
 
 ``--bench`` prints JSON lines: the live handler's per-frame cost (armature read, inference,
 geometry write) beside fite_core's bare inference for the same poses, in the same run.
@@ -36,6 +44,55 @@ def parse_frames(text: str) -> tuple[int, int]:
     return lo, hi
 
 
+FORMATS: tuple[str, ...] = ("pc2", "abc", "usd", "ply")
+
+
+def parse_formats(text: str) -> tuple[str, ...]:
+    items = tuple(dict.fromkeys(t.strip().lower() for t in text.split(",") if t.strip()))
+    bad = [t for t in items if t not in FORMATS]
+    if bad:
+        raise argparse.ArgumentTypeError(f"--format: unknown {bad}; choose from {FORMATS}")
+    return tuple(dict.fromkeys(("pc2", *items)))
+
+
+def bake_avatar(context: Any, obj: Any, directory: Path, name: str,
+                formats: tuple[str, ...] = ("pc2",)) -> Any:
+    """Bake the live avatar ``obj`` over the scene's frames into ``directory`` and remove
+    every live avatar object (they need fite_core); returns the
+    :class:`~fite_blender.addon.bake.BakeResult`."""
+    import bpy
+
+    from fite_blender.addon.avatar_object import avatar_objects
+    from fite_blender.addon.bake import BakeJob, BakeSettings
+    from fite_core.progress import progress
+
+    scene = context.scene
+    job = BakeJob(context, obj, BakeSettings(scene.frame_start, scene.frame_end,
+                                             str(directory), name=name, ply="ply" in formats,
+                                             alembic="abc" in formats, usd="usd" in formats))
+    for _ in progress(range(job.total), "bake"):
+        job.step()
+    result = job.finish()
+    for o in avatar_objects(scene):
+        bpy.data.objects.remove(o, do_unlink=True)
+    return result
+
+
+def save_blend(path: Path) -> None:
+    """Save the scene to ``path`` with every Mesh Cache path relative to it (the folder can
+    move), and no ``.blend1`` backup beside it."""
+    import bpy
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    bpy.context.preferences.filepaths.save_version = 0
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    for obj in bpy.data.objects:
+        for mod in obj.modifiers:
+            if mod.type == "MESH_CACHE" and not mod.filepath.startswith("//"):
+                mod.filepath = bpy.path.relpath(mod.filepath)
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG,
                                 description="Build (and render) a FITE avatar scene headless.")
@@ -49,6 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="points (0 = the model's; more are sampled on the template)")
     p.add_argument("--precision", choices=("fp32", "bf16", "auto"), default="auto",
                    help="the networks' arithmetic: auto = bf16 where the CPU or GPU has it")
+    p.add_argument("--format", type=parse_formats, default=("pc2",),
+                   help="caches of the bake, comma-separated: pc2 (always), abc, usd, ply")
+    p.add_argument("--live", action="store_true",
+                   help="keep the live, handler-driven avatar instead of baking it")
     p.add_argument("--render", help="folder for rendered PNG frames (Cycles, CPU)")
     p.add_argument("--frames", type=parse_frames, help="frames to render, a:b (inclusive)")
     p.add_argument("--resolution", type=int, default=256, help="render height in pixels")
@@ -208,15 +269,21 @@ def run(args: argparse.Namespace) -> int:
         if args.bench:
             for row in bench(context, obj, args.bench_frames):
                 print(json.dumps(row), flush=True)
+        out = Path(args.out).resolve() if args.out else None
+        if out is not None and not args.live:
+            baked = bake_avatar(context, obj, out.parent / f"{out.stem}_cache", "FITE Avatar Baked",
+                                args.format)
+            obj = bpy.data.objects[baked.baked_object]
+            info.update(avatar=obj.name, baked={"pc2": baked.pc2, "alembic": baked.alembic,
+                                                "usd": baked.usd, "ply_dir": baked.ply_dir,
+                                                "frames": baked.frames})
         if args.render:
             setup_render(scene, args.resolution, args.samples)
             frames = args.frames or (scene.frame_start, scene.frame_start)
             frame_camera(scene, obj, frames)
             info["rendered"] = render_frames(scene, Path(args.render), frames)
-        if args.out:
-            out = Path(args.out).resolve()
-            out.parent.mkdir(parents=True, exist_ok=True)
-            bpy.ops.wm.save_as_mainfile(filepath=str(out))
+        if out is not None:
+            save_blend(out)
             info["blend"] = str(out)
         if not args.bench:
             print(json.dumps(info), flush=True)

@@ -7,11 +7,11 @@ import argparse
 import importlib
 import importlib.util
 
-COMMAND_MODULES: tuple[str, ...] = ("synth_cli", "extension_cli", "demo_cli")
+COMMAND_MODULES: tuple[str, ...] = ("synth_cli", "extension_cli", "demo_cli", "prior_cli")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add the ``synth``, ``build-extension`` and ``demo`` command groups to ``sub``."""
+    """Add the ``synth``, ``build-extension``, ``demo`` and ``prior`` command groups."""
     for name in COMMAND_MODULES:
         modname = f"{__package__}.{name}"
         if importlib.util.find_spec(modname) is None:

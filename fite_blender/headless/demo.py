@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -22,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from fite_blender.headless.steps import Step, run_steps
 from fite_core.errors import FiteError
 from fite_core.fileio import load_npz, require_array, save_config, save_npz_atomic
 
@@ -55,49 +55,13 @@ def default_avatar_dir() -> Path:
 # ------------------------------------------------------------------ retraining
 
 
-def _fite(argv: list[str]) -> None:
-    """Run one ``fite`` command in this process; a non-zero status is an error."""
-    from fite_core.cli import main
-
-    print("+ fite " + " ".join(argv), flush=True)
-    rc = main(argv)
-    if rc:
-        raise FiteError(f"step failed with status {rc}: fite {' '.join(argv)}")
-
-
 def export_avatar(run_dir: Path, subject_dir: Path, out_dir: Path, recipe: DemoRecipe) -> None:
-    """Copy what inference needs from a stage-two run (no optimiser state) plus the held-out
-    ground truth (subsampled, float16) into ``out_dir``, atomically replacing it."""
-    import torch
-
-    from fite_core.avatar.mesh_mask import MESH_MASK_CONFIG_FILE, MESH_MASK_FILE
+    """Export a stage-two run for inference (:func:`fite_core.avatar.export.export_run`) plus
+    the held-out ground truth (subsampled, float16) into ``out_dir``, atomically replacing
+    it."""
+    from fite_core.avatar.export import export_run
     from fite_core.data.subject import open_subject
-    from fite_core.template.package import ClothedTemplate
 
-    tmp = out_dir.with_name(out_dir.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    ck = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)
-    keep = {k: v for k, v in ck.items() if k in ("format", "nets", "subjects", "point_index",
-                                                  "features", "step", "config")}
-    # inference only: no optimiser state, network weights in float16 (loading casts back)
-    keep["nets"] = {k: v.half() if v.is_floating_point() else v for k, v in ck["nets"].items()}
-    # each template keeps only the points the avatar was trained on (index -> 0..n-1)
-    (tmp / "templates").mkdir()
-    keep["point_index"] = []
-    for info, idx in zip(ck["subjects"], ck["point_index"], strict=True):
-        tpl = ClothedTemplate.load(run_dir / info["template"])
-        sel = idx.numpy()
-        tpl = dataclasses.replace(tpl, points=tpl.points[sel], normals=tpl.normals[sel],
-                                  point_weights=tpl.point_weights[sel])
-        tpl.save(tmp / info["template"])
-        keep["point_index"].append(torch.arange(len(sel), dtype=idx.dtype))
-    torch.save(keep, tmp / "checkpoint.pt")
-    shutil.copy2(run_dir / "config.toml", tmp / "config.toml")
-    for name in (MESH_MASK_FILE, MESH_MASK_CONFIG_FILE):  # which template faces the mesh keeps
-        if (run_dir / name).exists():
-            shutil.copy2(run_dir / name, tmp / name)
     # the held-out motion's simulated frames, as ground truth for the demo's metrics
     subject = open_subject(subject_dir)
     names = set(_split_names(subject_dir, "extrapolation"))
@@ -107,17 +71,18 @@ def export_avatar(run_dir: Path, subject_dir: Path, out_dir: Path, recipe: DemoR
     rng = np.random.default_rng(recipe.seed)
     m = min(recipe.holdout_points, frames[0].scan_pc.shape[0])
     idx = np.sort(rng.choice(frames[0].scan_pc.shape[0], m, replace=False))
-    save_npz_atomic(
-        tmp / HOLDOUT_FILE, motion=np.array(recipe.holdout),
-        poses=np.stack([f.pose for f in frames]).astype(np.float32),
-        transl=np.stack([f.transl for f in frames]).astype(np.float32),
-        points=np.stack([f.scan_pc[idx] for f in frames]).astype(np.float16),
-        normals=np.stack([f.scan_n[idx] for f in frames]).astype(np.float16),
-    )
-    save_config(recipe, tmp / RECIPE_FILE)
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    tmp.rename(out_dir)
+
+    def add_holdout(folder: Path) -> None:
+        save_npz_atomic(
+            folder / HOLDOUT_FILE, motion=np.array(recipe.holdout),
+            poses=np.stack([f.pose for f in frames]).astype(np.float32),
+            transl=np.stack([f.transl for f in frames]).astype(np.float32),
+            points=np.stack([f.scan_pc[idx] for f in frames]).astype(np.float16),
+            normals=np.stack([f.scan_n[idx] for f in frames]).astype(np.float16),
+        )
+        save_config(recipe, folder / RECIPE_FILE)
+
+    export_run(run_dir, out_dir, add_holdout)
 
 
 def _split_names(subject_dir: Path, kind: str) -> list[str]:
@@ -142,7 +107,7 @@ def retrain(work: Path, out_dir: Path, recipe: DemoRecipe | None = None) -> dict
     field = work / "field.npz"
     t_run, template = work / "template_run", work / "template.npz"
     a_run = work / "avatar_run"
-    steps: list[tuple[str, Path, list[str]]] = [
+    steps: list[Step] = [
         ("synth", subject / "splits.toml",
          ["synth", "--outfit", recipe.outfit, "--motions", ",".join(recipe.motions),
           "--holdout-motions", recipe.holdout, "--frames", str(recipe.frames),
@@ -158,16 +123,7 @@ def retrain(work: Path, out_dir: Path, recipe: DemoRecipe | None = None) -> dict
          ["avatar", "train", "--subjects", str(subject), "--template", str(template),
           "--profile", recipe.avatar_profile, "--out", str(a_run)]),
     ]
-    timings: dict[str, float] = {}
-    for name, output, argv in steps:
-        if output.exists():
-            print(f"= {name}: {output} exists, skipped", flush=True)
-            continue
-        t0 = time.perf_counter()
-        _fite(argv)
-        if name.endswith("_train"):
-            output.write_text("done\n")
-        timings[name] = time.perf_counter() - t0
+    timings = run_steps(steps)
     export_avatar(a_run, subject, out_dir, recipe)
     timings["total"] = sum(timings.values())
     return timings
@@ -264,8 +220,6 @@ def run_demo(avatar_dir: Path, out_dir: Path, strip_frames: int = 4, samples: in
 
     from fite_blender import addon
     from fite_blender.addon import operators
-    from fite_blender.addon.avatar_object import avatar_objects
-    from fite_blender.addon.bake import BakeJob, BakeSettings
     from fite_blender.headless import batch
     from fite_core.avatar.model import Avatar
     from fite_core.body.files import load_body
@@ -298,15 +252,8 @@ def run_demo(avatar_dir: Path, out_dir: Path, strip_frames: int = 4, samples: in
         set_point_radius(point_radius(obj))
         log(f"avatar: {len(obj.data.vertices)} points, frames {scene.frame_start}.."
             f"{scene.frame_end}")
-        job = BakeJob(context, obj, BakeSettings(scene.frame_start, scene.frame_end,
-                                                 str(out_dir), name="fite_demo", ply=True))
-        for _ in progress(range(job.total), "bake"):
-            job.step()
-        baked = job.finish()
-        baked_obj = bpy.data.objects[baked.baked_object]
         # the live avatar needs fite_core; the saved file keeps only the baked copy
-        for o in avatar_objects(scene):
-            bpy.data.objects.remove(o, do_unlink=True)
+        baked = batch.bake_avatar(context, obj, out_dir, "fite_demo", ("pc2", "ply"))
         batch.setup_render(scene, height, samples)
         scene.camera.data.lens = 60  # frame the figure, not the room
         scene.camera.location = (0.0, -4.2, 0.92)
@@ -319,12 +266,7 @@ def run_demo(avatar_dir: Path, out_dir: Path, strip_frames: int = 4, samples: in
             pngs.extend(Path(p) for p in batch.render_frames(scene, render_dir, (f, f)))
         _stitch(pngs, out_dir / "preview.png")
         blend = out_dir / "fite_demo.blend"
-        context.preferences.filepaths.save_version = 0  # no .blend1 backups beside it
-        bpy.ops.wm.save_as_mainfile(filepath=str(blend))
-        for mod in baked_obj.modifiers:  # a relative cache path keeps demo_out movable
-            if mod.type == "MESH_CACHE":
-                mod.filepath = bpy.path.relpath(mod.filepath)
-        bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+        batch.save_blend(blend)  # relative cache paths keep demo_out movable
     finally:
         addon.unregister()
     metrics = score(Avatar.load(avatar_dir), holdout)

@@ -96,11 +96,10 @@ class Trainer:
     def make_optimizer(self) -> None:
         """Adam over the features (and the networks when they train)."""
         groups = [{"params": list(self.features.parameters()), "lr": self.config.lr_feat}]
+        for p in self.nets.parameters():
+            p.requires_grad_(self.train_networks)
         if self.train_networks:
             groups.insert(0, {"params": list(self.nets.parameters()), "lr": self.config.lr_net})
-        else:
-            for p in self.nets.parameters():
-                p.requires_grad_(False)
         self.base_lrs = [float(g["lr"]) for g in groups]  # what lr_factor scales each step
         self.optim = torch.optim.Adam(groups)
 

@@ -15,7 +15,7 @@ def _paths(text: str) -> list[Path]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    parser = sub.add_parser("avatar", help="stage two: the point avatar (train, eval, fit-scan, "
+    parser = sub.add_parser("avatar", help="stage two: the point avatar (train, eval, "
                                            "bench)")
     asub = parser.add_subparsers(dest="avatar_command", metavar="SUBCOMMAND")
     asub.required = True
@@ -55,22 +55,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="the networks' precision at inference")
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(func=cmd_eval)
-
-    fs = asub.add_parser(
-        "fit-scan", help="animate novel scans with a trained model (paper A.6)",
-        description="Initialise the geometric features of a new template from a trained "
-                    "(multi-subject) model (kNN k=16, inverse distance, averaged over "
-                    "subjects), optimise only the features against the new scans "
-                    "(SCANS/train/*.npz); the result animates like any run.")
-    fs.add_argument("--avatar", required=True, type=Path, help="trained run folder")
-    fs.add_argument("--scans", required=True, type=Path, help="subject folder of the new scans")
-    fs.add_argument("--template", type=Path, default=None,
-                    help="template of the new scans (default: the run's first)")
-    fs.add_argument("--out", required=True, type=Path)
-    fs.add_argument("--steps", type=int, default=None)
-    fs.add_argument("--quiet", action="store_true")
-    fs.add_argument("--json", action="store_true")
-    fs.set_defaults(func=cmd_fit_scan)
 
     from fite_core.avatar.mesh_mask import MeshMaskConfig
 
@@ -165,18 +149,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
               f"{f['d_cham_x1e5']:.3f} S_cos {f['s_cos']:.4f}; LBS template d_cham x1e5 "
               f"{b['d_cham_x1e5']:.3f} S_cos {b['s_cos']:.4f}; reduction "
               f"{100 * rep['d_cham_reduction']:.1f}%")
-    return 0
-
-
-def cmd_fit_scan(args: argparse.Namespace) -> int:
-    from fite_core.avatar.fit_scan import fit_scan
-
-    rec = fit_scan(args.avatar, args.scans, args.out, args.template, args.steps,
-                   progress=not args.quiet)
-    if args.json:
-        print_json({"run": str(args.out), **rec})
-    else:
-        print(f"fitted run {args.out}: step {rec.get('step')}, loss {rec.get('loss')}")
     return 0
 
 

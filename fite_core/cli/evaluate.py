@@ -25,6 +25,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="at most N frames per outfit and split kind (0 = all)")
     p.add_argument("--field-resolution", type=int, default=0,
                    help="diffused-field grid (0 = the profile's)")
+    p.add_argument("--seeds", type=int, default=1,
+                   help="train every variant with this many seeds (0, 1, ...); cells become "
+                        "the mean and its standard deviation")
+    p.add_argument("--protocol", default="point",
+                   help="'point' (points against the scan's, always measured) and/or "
+                        "'paper' (both as screened Poisson surfaces first, 200 000 samples "
+                        "each; needs pymeshlab), comma-separated")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--json", action="store_true", help="print the result rows as JSON lines")
     p.set_defaults(func=_eval)
@@ -38,6 +45,10 @@ def reproduce_command(args: argparse.Namespace) -> str:
         parts += ["--max-frames", str(args.max_frames)]
     if args.field_resolution:
         parts += ["--field-resolution", str(args.field_resolution)]
+    if args.seeds != 1:
+        parts += ["--seeds", str(args.seeds)]
+    if args.protocol != "point":
+        parts += ["--protocol", args.protocol]
     return shlex.join(parts)
 
 
@@ -47,7 +58,9 @@ def _eval(args: argparse.Namespace) -> int:
     subjects = [Path(s) for s in args.subjects.split(",") if s.strip()]
     cfg = EvalConfig(profile=args.profile, split=args.split,
                      variants=tuple(parse_variants(args.variants)),
-                     max_frames=args.max_frames, field_resolution=args.field_resolution)
+                     max_frames=args.max_frames, field_resolution=args.field_resolution,
+                     seeds=args.seeds, protocols=tuple(
+                         p.strip() for p in args.protocol.split(",") if p.strip()))
     res = run_evaluation(subjects, args.out, cfg, command=reproduce_command(args),
                          progress=not args.quiet)
     if args.json:

@@ -27,6 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     info.add_argument("--json", action="store_true", help="one JSON object on stdout")
     info.set_defaults(func=cmd_info)
     register_fit(ssub)
+    register_avatar(ssub)
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -121,4 +122,67 @@ def cmd_fit(args: argparse.Namespace) -> int:
               f"{summary['height_m']} m, mean scan-to-body "
               + ", ".join(f"{s['mean_scan_to_body_m'] * 100:.2f} cm"
                           for s in summary["per_scan"]) + f" -> {out}", file=sys.stderr)
+    return 0
+
+
+def register_avatar(ssub: argparse._SubParsersAction) -> None:
+    from fite_core.avatar.config import PROFILES
+    from fite_core.avatar.scan_avatar import INIT_CHOICES, ScanAvatarConfig
+
+    d = ScanAvatarConfig()
+    av = ssub.add_parser(
+        "avatar", help="an animatable avatar from fitted scans and the shipped prior (A.6)",
+        description="From a subject folder of fitted scans (what `fite scan fit` writes; one "
+                    "scan is enough): train stage one on the scans, extract the clothed "
+                    "template, start its points' features from a pretrained model (kNN k=16 "
+                    "inverse distance, averaged over the model's subjects; paper A.6) and "
+                    "fit only the features, the networks frozen. OUT becomes a normal "
+                    "stage-two run (fite animate, fite avatar eval, the Blender loader). "
+                    "Resumes when OUT holds an unfinished one; prints one JSON line with "
+                    "the seconds per stage.")
+    av.add_argument("subject", type=Path, help="subject folder of fitted scans")
+    av.add_argument("--prior", default=d.prior,
+                    help="'default' (the shipped prior) or a stage-two run folder")
+    av.add_argument("--out", type=Path, required=True, help="the avatar's run folder")
+    av.add_argument("--profile", default=d.profile, choices=tuple(PROFILES),
+                    help="stage one's profile and stage two's schedule (default cpu)")
+    av.add_argument("--points", type=int, default=d.points,
+                    help="template points the avatar trains (default: the prior's)")
+    av.add_argument("--steps", type=int, default=d.steps,
+                    help="feature-only steps (default: the profile's)")
+    av.add_argument("--finetune-steps", type=int, default=d.finetune_steps,
+                    help="then this many steps that also train the networks (default 0)")
+    av.add_argument("--init", default=d.init, choices=INIT_CHOICES,
+                    help="features from the prior (paper A.6) or random (the ablation)")
+    av.add_argument("--precision", default=d.precision, choices=("fp32", "bf16", "auto"),
+                    help="stage two's precision in training (default auto)")
+    av.add_argument("--seed", type=int, default=d.seed)
+    av.add_argument("--json", action="store_true", help="one JSON line on stdout")
+    av.add_argument("--quiet", action="store_true", help="no progress bars")
+    av.set_defaults(func=cmd_avatar)
+
+
+def cmd_avatar(args: argparse.Namespace) -> int:
+    import sys
+
+    from fite_core.avatar.scan_avatar import ScanAvatarConfig, make_scan_avatar
+    from fite_core.cli.output import print_json
+
+    cfg = ScanAvatarConfig(prior=args.prior, profile=args.profile, points=args.points,
+                           steps=args.steps, finetune_steps=args.finetune_steps,
+                           init=args.init, precision=args.precision, seed=args.seed)
+
+    def report(stage: str) -> None:
+        if not args.quiet:
+            print(f"scan avatar: {stage}", file=sys.stderr, flush=True)
+
+    info = make_scan_avatar(args.subject, args.out, cfg, progress=not args.quiet,
+                            report=report)
+    if args.json:
+        print_json(info)
+    else:
+        print(f"scan avatar {info['run']}: {info['points']} points from {info['frames']} "
+              f"scan(s), {info['init']} features, {info['total_s']:.0f} s "
+              + ", ".join(f"{k} {v:.0f} s" for k, v in info["stages"].items()),
+              file=sys.stderr)
     return 0

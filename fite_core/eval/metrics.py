@@ -3,6 +3,9 @@
 Distances are divided by the ground truth's bounding-box diagonal. ``d_cham`` is the mean of
 the two mean squared nearest-neighbour distances (the printed Eq. (6) halved; tables report it
 x 1e5); ``s_cos`` is the mean of the two ``|mean dot|`` of matched normals.
+
+:func:`paper_metrics` is the published error protocol as a second metric: both point sets
+turned into screened Poisson surfaces first, then sampled (``fite eval --protocol paper``).
 """
 
 from __future__ import annotations
@@ -135,7 +138,57 @@ def mesh_point_metrics(vertices: np.ndarray, faces: np.ndarray, gt_points: np.nd
     """:func:`fite_core.eval.metrics.point_metrics` of ``samples`` area-uniform surface samples
     of a mesh (``vertices [V,3]``, ``faces [F,3]``; face normals) against a scan's oriented
     points ``[M,3]`` (docs/design.md §10: 200k samples on a mesh)."""
-    from fite_core.geometry.mesh import face_normals, sample_mesh_surface
-
     pts, fidx, _ = sample_mesh_surface(vertices, faces, samples, seed=seed)
     return point_metrics(pts, face_normals(vertices, faces)[fidx], gt_points, gt_normals)
+
+
+PAPER_SAMPLES = 200_000
+"""Surface samples per Poisson mesh in the paper's protocol."""
+PAPER_POISSON_DEPTH = 8
+"""Octree depth of the screened Poisson reconstruction (pymeshlab's default)."""
+
+
+def poisson_surface(points: np.ndarray, normals: np.ndarray, depth: int = PAPER_POISSON_DEPTH
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Screened Poisson surface (Kazhdan and Hoppe 2013, through pymeshlab) of oriented points
+    ``[N, 3]`` -> ``(vertices [V, 3], faces [F, 3])``."""
+    try:
+        import pymeshlab
+    except ImportError as exc:
+        raise FiteError("the paper's error protocol needs pymeshlab (pip install pymeshlab; "
+                        "`make venv` installs it)", field="protocol", found=str(exc)) from exc
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(points, np.float64),
+                               v_normals_matrix=_unit(np.asarray(normals, np.float64))))
+    ms.generate_surface_reconstruction_screened_poisson(depth=int(depth), preclean=True)
+    mesh = ms.current_mesh()
+    faces = np.asarray(mesh.face_matrix(), np.int64)
+    if len(faces) == 0:
+        raise FiteError("screened Poisson gave an empty surface", field="points",
+                        found=f"{len(points)} points")
+    return np.asarray(mesh.vertex_matrix(), np.float64), faces
+
+
+def poisson_samples(points: np.ndarray, normals: np.ndarray, samples: int = PAPER_SAMPLES,
+                    depth: int = PAPER_POISSON_DEPTH, seed: int = 0
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """``samples`` area-uniform points ``[S, 3]`` and their face normals on the screened
+    Poisson surface of oriented points."""
+    v, f = poisson_surface(points, normals, depth)
+    pts, fidx, _ = sample_mesh_surface(v, f, samples, seed=seed)
+    return pts.astype(np.float32), face_normals(v, f)[fidx].astype(np.float32)
+
+
+def paper_metrics(pred_pts: np.ndarray, pred_n: np.ndarray, gt_pts: np.ndarray,
+                  gt_n: np.ndarray, samples: int = PAPER_SAMPLES,
+                  depth: int = PAPER_POISSON_DEPTH, seed: int = 0,
+                  gt_samples: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, float]:
+    """The paper's error protocol: screened Poisson surfaces of the prediction and of the
+    ground truth, ``samples`` points on each, then :func:`point_metrics` (squared distances
+    over the ground truth's bounding-box diagonal, averaged over both directions).
+    ``gt_samples``: the ground truth's samples when already made (the same scan for every
+    model)."""
+    gs, gsn = gt_samples if gt_samples is not None else poisson_samples(
+        gt_pts, gt_n, samples, depth, seed)
+    ps, psn = poisson_samples(pred_pts, pred_n, samples, depth, seed + 1)
+    return point_metrics(ps, psn, gs, gsn, diag=bbox_diagonal(_points(gt_pts, "gt_pts")))

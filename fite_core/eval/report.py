@@ -37,27 +37,41 @@ def _fmt(v: Any, digits: int = 3) -> str:
 
 
 
+def _cell(r: dict[str, Any] | None, key: str) -> str:
+    """A table cell: the value, with ``± std`` when it is a mean over several seeds."""
+    if r is None or key not in r:
+        return "-"
+    if len(r.get("seeds", ())) > 1 and f"{key}_std" in r:
+        return f"{_fmt(r[key])} ± {_fmt(r[f'{key}_std'])}"
+    return _fmt(r[key])
+
+
 def results_tables(rows: Sequence[dict[str, Any]], order: Sequence[str] = ()) -> str:
     """Markdown tables shaped like Tables S1/S3/S5: per split kind one table, one row per
-    variant, one column pair (``d_cham`` x 1e5, ``S_cos``) per outfit; then the same layout
-    for the point-uniformity CV."""
+    variant, one column pair (``d_cham`` x 1e5, ``S_cos``) per outfit (``mean ± std`` over
+    seeds when there are several); the same for the paper's protocol when measured; then the
+    point-uniformity CV."""
     variants = _order((r["variant"] for r in rows), order)
     outfits = _order((r["outfit"] for r in rows), ())
     kinds = _order((r["split"] for r in rows), SPLIT_KINDS)
     cell = {(r["variant"], r["outfit"], r["split"]): r for r in rows}
+    protocols = [("d_cham", "s_cos", "")]
+    if any("d_cham_paper" in r for r in rows):
+        protocols.append(("d_cham_paper", "s_cos_paper", ", paper protocol"))
     lines: list[str] = []
-    for kind in kinds:
-        lines += [f"### {kind.capitalize()} (d_cham x 1e5, lower is better; S_cos, higher is "
-                  "better)", ""]
-        head = "| Method | " + " | ".join(f"{o} d_cham ↓ | {o} S_cos ↑" for o in outfits) + " |"
-        lines += [head, "|---|" + "---:|" * (2 * len(outfits))]
-        for v in variants:
-            vals = []
-            for o in outfits:
-                r = cell.get((v, o, kind))
-                vals += [_fmt(r["d_cham"]) if r else "-", _fmt(r["s_cos"]) if r else "-"]
-            lines.append(f"| {v} | " + " | ".join(vals) + " |")
-        lines.append("")
+    for d_key, s_key, label in protocols:
+        for kind in kinds:
+            lines += [f"### {kind.capitalize()}{label} (d_cham x 1e5, lower is better; S_cos, "
+                      "higher is better)", ""]
+            head = "| Method | " + " | ".join(f"{o} d_cham ↓ | {o} S_cos ↑" for o in outfits)
+            lines += [head + " |", "|---|" + "---:|" * (2 * len(outfits))]
+            for v in variants:
+                vals = []
+                for o in outfits:
+                    r = cell.get((v, o, kind))
+                    vals += [_cell(r, d_key), _cell(r, s_key)]
+                lines.append(f"| {v} | " + " | ".join(vals) + " |")
+            lines.append("")
     lines += ["### Point uniformity (CV of nearest-neighbour spacing, lower is more even)", ""]
     cols = [(o, k) for o in outfits for k in kinds]
     lines += ["| Method | " + " | ".join(f"{o} {k[:6]}." for o, k in cols) + " |",

@@ -51,6 +51,9 @@ VARIANT_DIRS: dict[str, str] = {"POP+PPE": "pop_ppe", "FITE-LS": "fite_ls",
 
 D_CHAM_SCALE = 1e5
 
+PROTOCOLS: tuple[str, ...] = ("point", "paper")
+"""Error protocols of ``fite eval --protocol``."""
+
 
 
 
@@ -61,7 +64,11 @@ class EvalConfig:
     ``profile`` picks every trainer's profile (``tiny``, ``cpu``, ``paper``); ``split`` the
     subjects' folder evaluated (``test`` holds interpolation and extrapolation frames);
     ``max_frames`` caps the frames per (outfit, split kind), 0 = all; ``field_resolution``
-    0 = the stage-one profile's ``field_resolution``.
+    0 = the stage-one profile's ``field_resolution``. ``seeds``: every variant is trained
+    with seeds ``seed .. seed + seeds - 1`` (both stages) and each cell is the mean over them,
+    with its standard deviation beside it. ``protocols``: ``point`` (the model's points
+    against the scan's, always) and ``paper`` (both first made screened Poisson surfaces:
+    :func:`fite_core.eval.metrics.paper_metrics`).
     """
 
     profile: str = "cpu"
@@ -70,6 +77,20 @@ class EvalConfig:
     max_frames: int = 0
     field_resolution: int = 0
     seed: int = 0
+    seeds: int = 1
+    protocols: tuple = ("point",)
+
+    def __post_init__(self) -> None:
+        self.protocols = tuple(dict.fromkeys(("point", *self.protocols)))
+        unknown = set(self.protocols) - set(PROTOCOLS)
+        if unknown:
+            raise FiteError("unknown error protocol", field="protocol",
+                            expected=f"some of {list(PROTOCOLS)}", found=str(sorted(unknown)))
+        if int(self.seeds) < 1:
+            raise FiteError("at least one seed", field="seeds", found=str(self.seeds))
+
+    def seed_list(self) -> list[int]:
+        return [int(self.seed) + i for i in range(int(self.seeds))]
 
 
 
@@ -100,9 +121,9 @@ def parse_variants(text: str | Sequence[str]) -> list[str]:
 class VariantRun:
     """Where a variant's artefacts for one subject live.
 
-    ``root``: ``runs/<subject>/<variant-dir>``; ``template``: the clothed template ``.npz``
-    (LBS: FITE's); ``template_run``: stage one's run (None for POP+PPE); ``avatar_run``: stage
-    two's run (None for LBS).
+    ``root``: ``runs/<subject>/[seed<k>/]<variant-dir>``; ``template``: the clothed template
+    ``.npz`` (LBS: FITE's); ``template_run``: stage one's run (None for POP+PPE);
+    ``avatar_run``: stage two's run (None for LBS).
     """
 
     variant: str
@@ -114,12 +135,16 @@ class VariantRun:
 
 
 
-def variant_run(report_dir: str | Path, subject_name: str, variant: str) -> VariantRun:
-    """The paths of ``variant`` for ``subject_name`` in a report folder."""
+def variant_run(report_dir: str | Path, subject_name: str, variant: str, seed: int = 0
+                ) -> VariantRun:
+    """The paths of ``variant`` for ``subject_name`` in a report folder: seed 0 under
+    ``runs/<subject>/``, another seed under ``runs/<subject>/seed<k>/``."""
     if variant not in VARIANT_DIRS:
         raise FiteError("unknown variant", field="variant", expected=str(list(VARIANTS)),
                         found=repr(variant))
     base = Path(report_dir) / "runs" / subject_name
+    if seed:
+        base = base / f"seed{seed}"
     root = base / VARIANT_DIRS[variant]
     if variant == "LBS":
         fite = base / VARIANT_DIRS["FITE"]
@@ -154,40 +179,43 @@ def diffused_field_path(report_dir: str | Path, body: Any, resolution: int,
 
 
 
-def _template_config(profile: str) -> Any:
+def _template_config(profile: str, seed: int = 0) -> Any:
     from fite_core.template.train import profile_config
 
-    return profile_config(profile)
+    return profile_config(profile, seed=seed)
 
 
 
-def _avatar_config(profile: str) -> Any:
+def _avatar_config(profile: str, seed: int = 0) -> Any:
     from fite_core.avatar.config import profile_config
 
-    return profile_config(profile)
+    return profile_config(profile, seed=seed)
 
 
 
 def prepare_template(subject_dir: str | Path, variant: str, report_dir: str | Path,
-                     config: EvalConfig, progress: bool = True) -> Path:
-    """Train stage one of ``variant`` (or build POP+PPE's body template) unless done, and
-    extract its template. Returns the template path."""
+                     config: EvalConfig, progress: bool = True, seed: int | None = None
+                     ) -> Path:
+    """Train stage one of ``variant`` with ``seed`` (default ``config.seed``; or build
+    POP+PPE's body template) unless done, and extract its template. Returns the template
+    path."""
     from fite_core.data.subject import open_subject
     from fite_core.template.extract import extract_run
 
+    seed = config.seed if seed is None else int(seed)
     subject = open_subject(subject_dir)
-    vr = variant_run(report_dir, subject.info.name, variant)
+    vr = variant_run(report_dir, subject.info.name, variant, seed)
     if variant == "LBS":
-        return prepare_template(subject_dir, "FITE", report_dir, config, progress)
+        return prepare_template(subject_dir, "FITE", report_dir, config, progress, seed)
     if vr.template.exists():
         return vr.template
     body = subject.load_body()
     vr.root.mkdir(parents=True, exist_ok=True)
-    tcfg = _template_config(config.profile)
+    tcfg = _template_config(config.profile, seed)
     if variant == "POP+PPE":
         from fite_core.template.package import template_from_body
 
-        tpl = template_from_body(body, tcfg.extract.n_points, seed=config.seed)
+        tpl = template_from_body(body, tcfg.extract.n_points, seed=seed)
         tpl.meta.update({"variant": variant})
         tpl.save(vr.template)
         return vr.template
@@ -225,20 +253,23 @@ def prepare_template(subject_dir: str | Path, variant: str, report_dir: str | Pa
 
 
 def prepare_avatar(subject_dir: str | Path, variant: str, report_dir: str | Path,
-                   config: EvalConfig, progress: bool = True) -> Path | None:
-    """Train stage two of ``variant`` on its template unless done (None for LBS)."""
+                   config: EvalConfig, progress: bool = True, seed: int | None = None
+                   ) -> Path | None:
+    """Train stage two of ``variant`` with ``seed`` (default ``config.seed``) on its template
+    unless done (None for LBS)."""
     from fite_core.avatar.train import train_avatar
     from fite_core.data.subject import open_subject
 
-    template = prepare_template(subject_dir, variant, report_dir, config, progress)
+    seed = config.seed if seed is None else int(seed)
+    template = prepare_template(subject_dir, variant, report_dir, config, progress, seed)
     if variant == "LBS":
         return None
     subject = open_subject(subject_dir)
-    vr = variant_run(report_dir, subject.info.name, variant)
+    vr = variant_run(report_dir, subject.info.name, variant, seed)
     assert vr.avatar_run is not None
     if not run_finished(vr.avatar_run):
-        train_avatar([subject.root], [template], vr.avatar_run, _avatar_config(config.profile),
-                     progress=progress)
+        train_avatar([subject.root], [template], vr.avatar_run,
+                     _avatar_config(config.profile, seed), progress=progress)
     return vr.avatar_run
 
 
@@ -291,20 +322,21 @@ class VariantModel:
 
 
 def load_variant_model(report_dir: str | Path, subject_name: str, variant: str,
-                       config: EvalConfig) -> VariantModel:
-    """The trained model of ``variant`` (LBS: FITE's template with as many points as FITE's
-    avatar uses, so point density is the same)."""
+                       config: EvalConfig, seed: int | None = None) -> VariantModel:
+    """The trained model of ``variant`` and ``seed`` (LBS: FITE's template with as many points
+    as FITE's avatar uses, so point density is the same)."""
     from fite_core.avatar.features import model_point_index
     from fite_core.avatar.model import Avatar
     from fite_core.template.package import ClothedTemplate
 
-    vr = variant_run(report_dir, subject_name, variant)
+    seed = config.seed if seed is None else int(seed)
+    vr = variant_run(report_dir, subject_name, variant, seed)
     if variant != "LBS":
         assert vr.avatar_run is not None
         return VariantModel(variant, avatar=Avatar.load(vr.avatar_run))
     tpl = ClothedTemplate.load(vr.template)
-    acfg = _avatar_config(config.profile)
-    fite_avatar = variant_run(report_dir, subject_name, "FITE").avatar_run
+    acfg = _avatar_config(config.profile, seed)
+    fite_avatar = variant_run(report_dir, subject_name, "FITE", seed).avatar_run
     if fite_avatar is not None and (fite_avatar / "config.toml").exists():
         from fite_core.avatar.train import config_from_run
 
@@ -315,14 +347,17 @@ def load_variant_model(report_dir: str | Path, subject_name: str, variant: str,
 
 
 def evaluate_model(model: VariantModel, subject: Any, kinds: dict[str, str],
-                   max_frames: int = 0, progress: bool = True, split: str = "test"
+                   max_frames: int = 0, progress: bool = True, split: str = "test",
+                   paper: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
                    ) -> list[dict[str, Any]]:
     """Per-frame metrics of one model on a subject's frames of ``split``.
 
     Returns one dict per frame: ``frame``, ``split`` (kind), ``d_cham`` (x 1e5), ``s_cos``,
-    ``uniformity_cv``. ``max_frames`` (per kind, evenly spaced) 0 = all.
+    ``uniformity_cv``; with ``paper`` (a cache ``{frame: scan's Poisson samples}``, filled
+    here) also ``d_cham_paper`` (x 1e5) and ``s_cos_paper``. ``max_frames`` (per kind,
+    evenly spaced) 0 = all.
     """
-    from fite_core.eval.metrics import point_metrics, uniformity_cv
+    from fite_core.eval.metrics import paper_metrics, point_metrics, poisson_samples, uniformity_cv
     from fite_core.progress import progress as bar
 
     paths = subject.frame_paths(split)
@@ -339,28 +374,56 @@ def evaluate_model(model: VariantModel, subject: Any, kinds: dict[str, str],
         frame = subject.load_frame(p)
         pts, nrm = model.pose(frame.pose, frame.transl)
         m = point_metrics(pts, nrm, frame.scan_pc, frame.scan_n)
-        out.append({"frame": p.stem, "split": kinds[p.stem],
-                    "d_cham": m["d_cham"] * D_CHAM_SCALE, "s_cos": m["s_cos"],
-                    "uniformity_cv": uniformity_cv(pts)})
+        row = {"frame": p.stem, "split": kinds[p.stem], "d_cham": m["d_cham"] * D_CHAM_SCALE,
+               "s_cos": m["s_cos"], "uniformity_cv": uniformity_cv(pts)}
+        if paper is not None:
+            if p.stem not in paper:
+                paper[p.stem] = poisson_samples(frame.scan_pc, frame.scan_n)
+            pm = paper_metrics(pts, nrm, frame.scan_pc, frame.scan_n, gt_samples=paper[p.stem])
+            row.update(d_cham_paper=pm["d_cham"] * D_CHAM_SCALE, s_cos_paper=pm["s_cos"])
+        out.append(row)
     return out
 
 
 
-def aggregate_rows(variant: str, outfit: str, per_frame: Iterable[dict[str, Any]]
+MEAN_KEYS: tuple[str, ...] = ("d_cham", "s_cos", "uniformity_cv", "d_cham_paper",
+                               "s_cos_paper")
+"""Per-frame metrics averaged into a row (the ``_paper`` ones when measured)."""
+
+
+def aggregate_rows(variant: str, outfit: str,
+                   per_seed: dict[int, Iterable[dict[str, Any]]] | Iterable[dict[str, Any]]
                    ) -> list[dict[str, Any]]:
-    """Means per split kind: rows ``{variant, outfit, split, d_cham, s_cos, uniformity_cv,
-    frames}`` (``d_cham`` already x 1e5 in the frame dicts)."""
-    by_kind: dict[str, list[dict[str, Any]]] = {}
-    for r in per_frame:
-        by_kind.setdefault(r["split"], []).append(r)
+    """Rows per split kind: ``{variant, outfit, split, d_cham, s_cos, uniformity_cv,
+    frames}`` (``d_cham`` already x 1e5 in the frame dicts), plus ``d_cham_paper`` and
+    ``s_cos_paper`` when measured. Given ``{seed: frames}``, each value is the mean over the
+    seeds of the per-seed frame means, with ``<key>_std`` (the standard deviation over the
+    seeds, ddof 1; 0 for one seed) and ``seeds`` beside it."""
+    if not isinstance(per_seed, dict):
+        per_seed = {0: per_seed}
+    means: dict[str, dict[int, dict[str, float]]] = {}
+    frames: dict[str, int] = {}
+    for seed, rows_in in per_seed.items():
+        by_kind: dict[str, list[dict[str, Any]]] = {}
+        for r in rows_in:
+            by_kind.setdefault(r["split"], []).append(r)
+        for kind, rs in by_kind.items():
+            means.setdefault(kind, {})[seed] = {
+                k: float(np.mean([r[k] for r in rs])) for k in MEAN_KEYS if k in rs[0]}
+            frames[kind] = len(rs)
     rows = []
-    for kind in sorted(by_kind, key=lambda k: (SPLIT_KINDS + (k,)).index(k)):
-        rs = by_kind[kind]
-        rows.append({"variant": variant, "outfit": outfit, "split": kind,
-                     "d_cham": float(np.mean([r["d_cham"] for r in rs])),
-                     "s_cos": float(np.mean([r["s_cos"] for r in rs])),
-                     "uniformity_cv": float(np.mean([r["uniformity_cv"] for r in rs])),
-                     "frames": len(rs)})
+    for kind in sorted(means, key=lambda k: (SPLIT_KINDS + (k,)).index(k)):
+        seeds = sorted(means[kind])
+        row: dict[str, Any] = {"variant": variant, "outfit": outfit, "split": kind}
+        for key in MEAN_KEYS:
+            vals = [means[kind][s][key] for s in seeds if key in means[kind][s]]
+            if not vals:
+                continue
+            row[key] = float(np.mean(vals))
+            row[f"{key}_std"] = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
+        row["frames"] = frames[kind]
+        row["seeds"] = seeds
+        rows.append(row)
     return rows
 
 
@@ -414,11 +477,16 @@ def run_evaluation(subject_dirs: Sequence[str | Path], out_dir: str | Path, conf
     labels = outfit_labels(subjects)
     timings: dict[str, float] = {}
     split_sources: dict[str, str] = {}
-    jobs = [(s, v) for s in subjects for v in variants]
-    for subj, variant in bar(jobs, "eval: training", quiet=not progress):
+    seeds = config.seed_list()
+
+    def key(subj: Any, variant: str, seed: int) -> str:
+        return f"{subj.info.name}/{variant}" + (f"/seed{seed}" if seed else "")
+
+    jobs = [(s, v, k) for k in seeds for s in subjects for v in variants]
+    for subj, variant, seed in bar(jobs, "eval: training", quiet=not progress):
         t0 = time.perf_counter()
-        prepare_avatar(subj.root, variant, out, config, progress)
-        timings[f"{subj.info.name}/{variant}/train_s"] = round(time.perf_counter() - t0, 2)
+        prepare_avatar(subj.root, variant, out, config, progress, seed)
+        timings[key(subj, variant, seed) + "/train_s"] = round(time.perf_counter() - t0, 2)
     rows: list[dict[str, Any]] = []
     per_frame: dict[str, list[dict[str, Any]]] = {}
     for subj, label in zip(subjects, labels, strict=True):
@@ -427,14 +495,19 @@ def run_evaluation(subject_dirs: Sequence[str | Path], out_dir: str | Path, conf
         if not kinds:
             raise FiteError("no frames to evaluate", path=subj.root / config.split,
                             expected="*.npz frames", found="none")
+        scan_samples: dict[str, Any] | None = {} if "paper" in config.protocols else None
         for variant in variants:
-            t0 = time.perf_counter()
-            model = load_variant_model(out, subj.info.name, variant, config)
-            frames = evaluate_model(model, subj, kinds, config.max_frames, progress,
-                                    config.split)
-            timings[f"{subj.info.name}/{variant}/eval_s"] = round(time.perf_counter() - t0, 2)
-            per_frame[f"{subj.info.name}/{variant}"] = frames
-            rows.extend(aggregate_rows(variant, label, frames))
+            by_seed = {}
+            for seed in seeds:
+                t0 = time.perf_counter()
+                model = load_variant_model(out, subj.info.name, variant, config, seed)
+                frames = evaluate_model(model, subj, kinds, config.max_frames, progress,
+                                        config.split, scan_samples)
+                timings[key(subj, variant, seed) + "/eval_s"] = round(
+                    time.perf_counter() - t0, 2)
+                per_frame[key(subj, variant, seed)] = frames
+                by_seed[seed] = frames
+            rows.extend(aggregate_rows(variant, label, by_seed))
     curves: dict[str, dict[str, Path]] = {"Stage one (implicit template)": {},
                                           "Stage two (point avatar)": {}}
     for subj, label in zip(subjects, labels, strict=True):
@@ -450,6 +523,16 @@ def run_evaluation(subject_dirs: Sequence[str | Path], out_dir: str | Path, conf
                     vr.avatar_run / "log.jsonl"
     notes = [f"profile `{config.profile}`, split `{config.split}`; frames per cell in "
              "results.json"]
+    if len(seeds) > 1:
+        notes.append(f"every cell: the mean ± standard deviation over {len(seeds)} training "
+                     f"seeds ({', '.join(map(str, seeds))}) of both stages; call a difference "
+                     "only where it exceeds the spread")
+    if "paper" in config.protocols:
+        from fite_core.eval.metrics import PAPER_POISSON_DEPTH, PAPER_SAMPLES
+
+        notes.append(f"paper protocol: prediction and scan each turned into a screened "
+                     f"Poisson surface (depth {PAPER_POISSON_DEPTH}, pymeshlab), "
+                     f"{PAPER_SAMPLES} samples on each, then the same d_cham and S_cos")
     notes += [f"{n}: split kinds from {src}" for n, src in split_sources.items()]
     if "FITE-LS" in variants:
         from fite_core.skinning.learned import ls_profile_config

@@ -74,3 +74,32 @@ def test_more_points_than_the_model_has_are_sampled_on_the_template(tiny_avatar)
     assert np.array_equal(av.pose(poses, transl, points=n)[0], dense)
     with pytest.raises(FiteError, match="points"):
         av.pose(poses, transl, points=10**7)
+
+
+def test_points_on_faces_the_mesh_mask_drops_leave_the_output(tiny_avatar, tmp_path):
+    """The watertight template closes hems with surface no scan has: model points whose
+    nearest mesh vertex only dropped faces use are not output (all are without the mask)."""
+    import shutil
+
+    from fite_core.avatar.mesh_mask import MeshMaskConfig, save_mesh_masks
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_avatar.run, run)
+    full = Avatar.load(run, mesh_mask=False)
+    tpl = full.template
+    verts = np.asarray(tpl.mesh_vertices)
+    keep = verts[np.asarray(tpl.mesh_faces)].mean(1)[:, 1] > np.median(verts[:, 1])  # top half
+    save_mesh_masks(run, [keep], MeshMaskConfig())
+    masked = Avatar.load(run)
+    assert full.num_points == full.state.num_points
+    assert 0 < masked.num_points < full.num_points
+    pose = np.zeros((1, 72), np.float32)
+    every, _ = full.pose(pose, np.zeros((1, 3)))
+    some, _ = masked.pose(pose, np.zeros((1, 3)))
+    assert some.shape == (1, masked.num_points, 3)
+    # the kept points are some of the model points, unchanged
+    from scipy.spatial import cKDTree
+
+    assert cKDTree(every[0]).query(some[0])[0].max() < 1e-5
+    dense, _ = masked.pose(pose, np.zeros((1, 3)), points=3 * full.num_points)
+    assert dense.shape == (1, 3 * full.num_points, 3)

@@ -71,7 +71,7 @@ def test_demo_end_to_end_and_blend_plays_without_fite_core(tmp_path, open_body):
     from fite_core.avatar.model import Avatar
 
     exported, original = Avatar.load(avatar_dir), Avatar.load(run)
-    assert exported.template.num_points == exported.num_points == original.num_points
+    assert exported.template.num_points == exported.state.num_points == original.state.num_points
     poses, transl = np.zeros((1, 72), np.float32), np.zeros((1, 3), np.float32)
     assert np.abs(exported.pose(poses, transl)[0] - original.pose(poses, transl)[0]).max() < 2e-3
 

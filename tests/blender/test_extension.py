@@ -112,7 +112,8 @@ def test_zip_layout(env):
     want = {"fite_core/assets/" + p.relative_to(assets).as_posix() for p in assets.rglob("*")
             if p.is_file() and "__pycache__" not in p.parts}
     assert "fite_core/assets/demo_avatar/checkpoint.pt" in want
-    assert want <= inner, sorted(want - inner)  # every asset, the demo checkpoint included
+    assert "fite_core/assets/prior/checkpoint.pt" in want
+    assert want <= inner, sorted(want - inner)  # every asset, both checkpoints included
     assert not any("__pycache__" in n or n.endswith(".pyc") for n in inner)
 
 
@@ -393,7 +394,7 @@ def test_inspection_operators(env):
         rgba = np.empty(len(feat.data.vertices) * 4, np.float32)
         feat.data.color_attributes["fite_pca"].data.foreach_get("color", rgba)
         rgba = rgba.reshape(-1, 4)
-        assert len(rgba) == live.avatar.num_points and np.all((rgba >= 0) & (rgba <= 1))
+        assert len(rgba) == live.avatar.state.num_points and np.all((rgba >= 0) & (rgba <= 1))
         assert rgba[:, :3].std(0).min() > 0.05  # three components, spread out
     finally:
         for obj in made:

@@ -257,7 +257,9 @@ class _Modal:
 
     def __init__(self, mod, job):
         self._job, self._timer, self.refit, self.reports = job, None, False, []
-        for name in ("modal", "_stop", "stop_job", "_done"):
+        self.what, self.cancelled_note = mod._FitOperator.what, mod._FitOperator.cancelled_note
+        for name in ("modal", "_stop", "stop_job", "job_update", "job_cancel", "job_finish",
+                     "job_status"):
             setattr(self, name, getattr(mod._FitOperator, name).__get__(self))
 
     def report(self, kind, text):
@@ -349,3 +351,47 @@ def test_panel_draws(env, capsys):
     assert "label: Select the scan: a mesh object" in _draw(env)
     bpy.data.objects.remove(empty)
     _activate(env["scan"])
+
+
+def test_make_avatar_loads_on_the_fitted_armature_and_bakes(env, tiny_avatar, tmp_path):
+    """Make Avatar on the fitted scan (tiny profile, the tiny avatar as the prior): the avatar
+    appears on the fitted armature, becomes the Avatar panel's run, and an imported motion
+    drives it through Load Avatar and Bake (PC2)."""
+    from fite_blender.addon import operators
+    from fite_core.avatar.model import Avatar
+    from fite_core.geometry.pointcache import read_pc2
+    from fite_core.motion.builtin import procedural_motion
+    from fite_core.motion.files import save_amass_npz
+
+    s = bpy.context.scene.fite_scan
+    assert s.result_dir, "needs the fit of the earlier tests"
+    s.prior_dir, s.avatar_profile = str(tiny_avatar.run), "tiny"
+    out = tmp_path / "avatar"
+    t0 = time.perf_counter()
+    assert bpy.ops.fite.scan_avatar(directory=str(out)) == {"FINISHED"}
+    env["avatar_s"] = time.perf_counter() - t0
+    obj = bpy.data.objects["FITE Scan Avatar"]
+    arm, _ = _rig()
+    assert obj.parent == arm and obj["fite_run_dir"] == str(out)
+    assert bpy.context.scene.fite.run_dir == str(out)
+    assert (out / "subject" / "subject.toml").is_file() and (out / "checkpoint.pt").is_file()
+    assert Avatar.load(out).subjects == ["subject"]
+    # an imported motion drives it: Load Avatar on the motion's armature, then Bake
+    motion = tmp_path / "walk.npz"
+    save_amass_npz(motion, procedural_motion("walk", 6, fps=30.0),
+                   root_joint=env["body"].joints[0])
+    walker = operators.import_motion(bpy.context, motion, "open")
+    moved = operators.load_avatar_onto(bpy.context, out, walker, "POINTS")
+    assert bpy.ops.fite.bake(object=moved.name, directory=str(tmp_path / "bake"),
+                             frame_start=1, frame_end=4, name="Walk") == {"FINISHED"}
+    frames = read_pc2(tmp_path / "bake" / "Walk.pc2")
+    assert frames.shape[0] == 4 and np.abs(frames[3] - frames[0]).max() > 1e-3
+
+
+def test_make_avatar_refuses_another_fits_folder(env, tmp_path):
+    other = tmp_path / "taken"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    with pytest.raises(RuntimeError, match="holds other files"):
+        bpy.ops.fite.scan_avatar(directory=str(other))
+    assert (other / "notes.txt").read_text() == "mine"

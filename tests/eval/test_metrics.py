@@ -118,3 +118,20 @@ def test_mesh_metric_is_zero_on_its_own_surface():
     lifted = mesh_point_metrics(v + [0, 0, 0.1], f, gt, n, samples=20000)
     assert same["d_cham"] < 1e-4 * lifted["d_cham"] * 100 and same["s_cos"] > 0.999
     assert lifted["d_cham"] == pytest.approx((0.1 / np.sqrt(2)) ** 2, rel=0.05)
+
+
+def test_paper_protocol_on_spheres():
+    """Screened Poisson surfaces of two sampled unit spheres: the same sphere scores about 0,
+    a sphere of radius 1.1 about the squared gap over the bounding-box diagonal."""
+    from fite_core.eval.metrics import paper_metrics
+
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(6000, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    q = rng.normal(size=(6000, 3))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    same = paper_metrics(p, p, q, q, samples=20000)
+    assert same["d_cham"] < 2e-5 and same["s_cos"] > 0.99
+    bigger = paper_metrics(p * 1.1, p, q, q, samples=20000)
+    expected = (0.1 / same["diag"]) ** 2
+    assert 0.7 * expected < bigger["d_cham"] < 1.3 * expected
