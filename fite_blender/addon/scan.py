@@ -168,8 +168,24 @@ def settings(context: Any) -> FiteScanSettings:
 # ---------------------------------------------------------------- process state
 
 
+class ProcessJob:
+    """What the jobs of the Scan panel share: a ``process`` (``subprocess.Popen``) writing
+    into open ``files`` (its stdout and stderr)."""
+
+    process: subprocess.Popen
+    files: list[IO]
+
+    def running(self) -> bool:
+        return self.process.poll() is None
+
+    def close(self) -> None:
+        for fh in self.files:
+            fh.close()
+        self.files.clear()
+
+
 @dataclasses.dataclass
-class ScanFitJob:
+class ScanFitJob(ProcessJob):
     """A ``fite scan fit`` subprocess and its run folder (the scan PLY, the start of a refit,
     its stdout and stderr, the subject folder it writes)."""
 
@@ -198,14 +214,6 @@ class ScanFitJob:
     @property
     def scan_ply(self) -> Path:
         return self.folder / f"{self.name}.ply"
-
-    def running(self) -> bool:
-        return self.process.poll() is None
-
-    def close(self) -> None:
-        for fh in self.files:
-            fh.close()
-        self.files.clear()
 
 
 @dataclasses.dataclass

@@ -41,6 +41,7 @@ from .scan import (
     CancelJobOperator,
     FiteScanStatus,
     JobOperator,
+    ProcessJob,
     fitted_rig,
     settings,
 )
@@ -52,7 +53,7 @@ RESULT = "make_avatar.json"
 
 
 @dataclasses.dataclass
-class ScanAvatarJob:
+class ScanAvatarJob(ProcessJob):
     """A ``fite scan avatar`` subprocess writing the avatar folder ``out``."""
 
     process: subprocess.Popen
@@ -68,14 +69,6 @@ class ScanAvatarJob:
     @property
     def result(self) -> Path:
         return self.out / RESULT
-
-    def running(self) -> bool:
-        return self.process.poll() is None
-
-    def close(self) -> None:
-        for fh in self.files:
-            fh.close()
-        self.files.clear()
 
 
 def _job() -> ScanAvatarJob | None:

@@ -3,8 +3,8 @@ shipped prior are made this way).
 
 ``export_run(run, out)`` writes ``out`` atomically (a sibling folder that then takes its
 place): ``config.toml``, ``checkpoint.pt`` without optimiser state and with the network
-weights and the geometric features in float16 (loading casts them back), ``templates/`` keeping only the points the run
-trained, and the mesh mask when the run has one.
+weights and the geometric features in float16 (loading casts them back), ``templates/``
+keeping only the points the run trained, and the mesh mask when the run has one.
 """
 
 from __future__ import annotations
