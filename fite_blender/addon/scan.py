@@ -169,11 +169,15 @@ def settings(context: Any) -> FiteScanSettings:
 
 
 class ProcessJob:
-    """What the jobs of the Scan panel share: a ``process`` (``subprocess.Popen``) writing
-    into open ``files`` (its stdout and stderr)."""
+    """What the jobs of the Scan panel share: a ``process`` (``subprocess.Popen``, started
+    by :func:`spawn` at time ``started``) writing into open ``files`` (its stdout and its
+    stderr, the ``console`` log); ``cancelled`` once :meth:`stop` ended it."""
 
     process: subprocess.Popen
     files: list[IO]
+    started: float
+    cancelled: bool
+    console: Path
 
     def running(self) -> bool:
         return self.process.poll() is None
@@ -182,6 +186,34 @@ class ProcessJob:
         for fh in self.files:
             fh.close()
         self.files.clear()
+
+    def stop(self) -> None:
+        """Terminate the subprocess (:func:`.operators.stop_process`) and close its files."""
+        stop_process(self.process)
+        self.cancelled = True
+        self.close()
+
+
+def spawn(cmd: list[str], stdout: Path, console: Path) -> tuple[subprocess.Popen, list[IO]]:
+    """Start ``cmd`` (a ``fite`` command line) with its stdout into ``stdout`` and its stderr
+    into ``console``; returns the process and the two open files."""
+    out = open(stdout, "w", encoding="utf-8")
+    err = open(console, "w", encoding="utf-8")
+    try:
+        return subprocess.Popen(cmd, stdout=out, stderr=err, env=subprocess_env()), [out, err]
+    except OSError:
+        out.close()
+        err.close()
+        raise
+
+
+def read_progress(status: Any, job: ProcessJob) -> tuple[str, re.Match | None]:
+    """``status.running`` and ``status.elapsed`` of ``job``; returns the last progress line of
+    its console and the ``done/total`` count in it (None when there is none)."""
+    status.running = job.running()
+    status.elapsed = time.time() - job.started
+    line = last_progress_line(job.console)
+    return line, re.search(r"(\d+)/(\d+)", line)
 
 
 @dataclasses.dataclass
@@ -438,18 +470,11 @@ def start_fit(context: Any, refit: bool = False) -> ScanFitJob:
             init = folder / "start.npz"
             write_start(init, name, *start)
         cmd = fit_command(folder / f"{name}.ply", folder / SUBJECT, body, config, init)
-        out = open(folder / "stdout.json", "w", encoding="utf-8")
-        err = open(folder / "console.log", "w", encoding="utf-8")
-        try:
-            proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=subprocess_env())
-        except OSError:
-            out.close()
-            err.close()
-            raise
+        proc, files = spawn(cmd, folder / "stdout.json", folder / "console.log")
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
         raise
-    job = ScanFitJob(proc, folder, obj.name, name, body, refit, time.time(), [out, err])
+    job = ScanFitJob(proc, folder, obj.name, name, body, refit, time.time(), files)
     sess.job = job
     status = context.window_manager.fite_scan_status
     status.running, status.done, status.total, status.elapsed = True, 0, 0, 0.0
@@ -461,10 +486,7 @@ def update_status(context: Any, job: ScanFitJob) -> float:
     """Progress of ``job`` from its stderr bar into ``window_manager.fite_scan_status``;
     returns the fraction done."""
     status = context.window_manager.fite_scan_status
-    status.running = job.running()
-    status.elapsed = time.time() - job.started
-    line = last_progress_line(job.console)
-    found = re.search(r"(\d+)/(\d+)", line)
+    line, found = read_progress(status, job)
     if found:
         status.done, status.total = int(found[1]), int(found[2])
     label = line.split(":", 1)[0].strip() if ":" in line else ""
@@ -489,9 +511,7 @@ def cancel_fit() -> bool:
     job = sess.job if sess is not None else None
     if job is None or not job.running():
         return False
-    stop_process(job.process)
-    job.cancelled = True
-    job.close()
+    job.stop()
     shutil.rmtree(job.folder, ignore_errors=True)
     sess.job = None
     return True

@@ -28,13 +28,7 @@ import bpy
 from bpy.props import PointerProperty
 
 from .bake import absolute_folder
-from .operators import (
-    failure_message,
-    last_progress_line,
-    load_avatar_onto,
-    stop_process,
-    subprocess_env,
-)
+from .operators import failure_message, load_avatar_onto
 from .preferences import runtime
 from .scan import (
     SUBJECT,
@@ -43,7 +37,9 @@ from .scan import (
     JobOperator,
     ProcessJob,
     fitted_rig,
+    read_progress,
     settings,
+    spawn,
 )
 
 #: what ``fite scan avatar`` needs
@@ -141,15 +137,8 @@ def start_scan_avatar(context: Any, directory: str = "") -> ScanAvatarJob:
     prior = str(absolute_folder(s.prior_dir, "prior folder")) if s.prior_dir else ""
     subject = prepare_folder(fit_dir, out)
     cmd = avatar_command(subject, out, s.avatar_profile, prior, int(s.avatar_points))
-    stdout = open(out / RESULT, "w", encoding="utf-8")
-    console = open(out / CONSOLE, "w", encoding="utf-8")
-    try:
-        proc = subprocess.Popen(cmd, stdout=stdout, stderr=console, env=subprocess_env())
-    except OSError:
-        stdout.close()
-        console.close()
-        raise
-    job = ScanAvatarJob(proc, out, time.time(), [stdout, console])
+    proc, files = spawn(cmd, out / RESULT, out / CONSOLE)
+    job = ScanAvatarJob(proc, out, time.time(), files)
     runtime().scan_avatar = job
     status = context.window_manager.fite_scan_avatar_status
     status.running, status.done, status.total, status.elapsed = True, 0, 0, 0.0
@@ -159,13 +148,8 @@ def start_scan_avatar(context: Any, directory: str = "") -> ScanAvatarJob:
 
 def update_avatar_status(context: Any, job: ScanAvatarJob) -> float:
     """The stage and its bar from the job's stderr into ``fite_scan_avatar_status``."""
-    import re
-
     status = context.window_manager.fite_scan_avatar_status
-    status.running = job.running()
-    status.elapsed = time.time() - job.started
-    line = last_progress_line(job.console)
-    found = re.search(r"(\d+)/(\d+)", line)
+    line, found = read_progress(status, job)
     if found:
         status.done, status.total = int(found[1]), int(found[2])
     else:
@@ -179,9 +163,7 @@ def cancel_scan_avatar() -> bool:
     job = _job()
     if job is None or not job.running():
         return False
-    stop_process(job.process)
-    job.cancelled = True
-    job.close()
+    job.stop()
     runtime().scan_avatar = None
     return True
 

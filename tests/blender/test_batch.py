@@ -44,21 +44,24 @@ class Block:
             raise ImportError(f"blocked on the render node: {name}")
 sys.meta_path.insert(0, Block())
 import bpy, numpy as np
+def vertices(obj, f):
+    """(object-space, world-space) evaluated vertices of obj at frame f"""
+    bpy.context.scene.frame_set(f)
+    ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    me = ev.to_mesh()
+    co = np.empty(len(me.vertices) * 3, np.float32)
+    me.vertices.foreach_get("co", co)
+    m = np.array(ev.matrix_world, dtype=np.float64)
+    ev.to_mesh_clear()
+    co = co.reshape(-1, 3)
+    return co.tolist(), (co @ m[:3, :3].T + m[:3, 3]).tolist()
 bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
 obj = bpy.data.objects["FITE Avatar Baked"]
 for m in obj.modifiers:  # the points modifier makes a point cloud: read the cached vertices
     m.show_viewport = m.type == "MESH_CACHE"
 out = {}
 for f in (1, 5):
-    bpy.context.scene.frame_set(f)
-    ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
-    me = ev.to_mesh()
-    co = np.empty(len(me.vertices) * 3, np.float32)
-    me.vertices.foreach_get("co", co)
-    out[f] = co.tolist()
-    m = np.array(ev.matrix_world, dtype=np.float64)
-    out[f"blend:{f}"] = (co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3]).tolist()
-    ev.to_mesh_clear()
+    out[f], out[f"blend:{f}"] = vertices(obj, f)
 fps = bpy.context.scene.render.fps
 for path in sys.argv[2:]:  # the Alembic and USD caches, imported into an empty scene
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -69,14 +72,7 @@ for path in sys.argv[2:]:  # the Alembic and USD caches, imported into an empty 
         bpy.ops.wm.usd_import(filepath=path)
     obj = next(o for o in bpy.data.objects if o.type == "MESH")
     for f in (1, 5):
-        bpy.context.scene.frame_set(f)
-        ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
-        me = ev.to_mesh()
-        co = np.empty(len(me.vertices) * 3, np.float32)
-        me.vertices.foreach_get("co", co)
-        m = np.array(ev.matrix_world, dtype=np.float64)
-        out[f"{path[-4:]}:{f}"] = (co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3]).tolist()
-        ev.to_mesh_clear()
+        out[f"{path[-4:]}:{f}"] = vertices(obj, f)[1]
 print(json.dumps(out))
 '''
 
