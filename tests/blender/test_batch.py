@@ -123,3 +123,13 @@ def test_batch_bakes_a_scene_that_plays_where_nothing_of_fite_is(tmp_path, open_
         for f in (1, 5):
             np.testing.assert_allclose(got[f"{ext}:{f}"], world[f], atol=1e-5)
         assert np.abs(got[f"{ext}:5"] - got[f"{ext}:1"]).max() > 1e-3
+
+
+def test_batch_formats_always_bake_pc2_and_refuse_unknown_caches():
+    import argparse
+
+    from fite_blender.headless.batch import parse_formats
+
+    assert parse_formats("abc,usd") == ("pc2", "abc", "usd")
+    with pytest.raises(argparse.ArgumentTypeError, match="unknown"):
+        parse_formats("fbx")

@@ -395,3 +395,20 @@ def test_make_avatar_refuses_another_fits_folder(env, tmp_path):
     with pytest.raises(RuntimeError, match="holds other files"):
         bpy.ops.fite.scan_avatar(directory=str(other))
     assert (other / "notes.txt").read_text() == "mine"
+
+
+def test_avatar_folder_of_another_fit_is_refused(env, tmp_path):
+    from fite_blender.addon.scan_avatar import prepare_folder
+
+    fits = []
+    for i in range(2):
+        fit = tmp_path / f"fit{i}"
+        fit.mkdir()
+        (fit / "fit.npz").write_bytes(bytes([i]) * 8)
+        fits.append(fit)
+    out = tmp_path / "avatar"
+    assert prepare_folder(fits[0], out) == out / "subject"
+    assert prepare_folder(fits[0], out) == out / "subject"  # the same fit: resumed
+    with pytest.raises(ValueError, match="the avatar of another fit"):
+        prepare_folder(fits[1], out)
+    assert (out / "subject" / "fit.npz").read_bytes() == bytes([0]) * 8

@@ -66,3 +66,11 @@ def test_report_folder_refuses_other_profile(tmp_path):
     check_report_config(tmp_path, EvalConfig(profile="tiny", max_frames=3))
     with pytest.raises(FiteError, match="profile"):
         check_report_config(tmp_path, EvalConfig(profile="cpu"))
+
+
+def test_eval_config_refuses_unknown_protocols_and_no_seeds():
+    assert EvalConfig(protocols=("paper",)).protocols == ("point", "paper")
+    with pytest.raises(FiteError, match="unknown error protocol"):
+        EvalConfig(protocols=("poisson",))
+    with pytest.raises(FiteError, match="at least one seed"):
+        EvalConfig(seeds=0)
