@@ -304,6 +304,7 @@ def run_loop(
     done_extra: Callable[[], Mapping[str, Any]] | None = None,
     callback: Callable[[int, Mapping[str, float]], None] | None = None,
     progress: bool = True,
+    writer: bool = True,
 ) -> LoopResult:
     """Train steps ``start .. total-1`` (or up to ``stop_after``) with logging, checkpoints and
     resume bookkeeping.
@@ -324,6 +325,8 @@ def run_loop(
             evaluation), called with the number of steps done.
         done_extra: fields added to the ``done`` record.
         callback: called after every step with ``(steps done, metrics)``; may raise to stop.
+        writer: False on the ranks of a distributed run other than rank 0: the same loop,
+            with nothing written (no log, no checkpoint).
 
     Returns: :class:`LoopResult`. A run already done (``start >= total`` and a log that ends
     with ``done``) is returned as it is, its log untouched.
@@ -333,13 +336,18 @@ def run_loop(
         final = run.final_record()
         if final is not None:
             return LoopResult(start, total, final, elapsed, finished=True)
-    if start == 0:
+
+    def append(record: Mapping[str, Any]) -> None:
+        if writer:
+            run.append(record)
+
+    if writer and start == 0:
         write_text_atomic(run.log_path, "")
-        run.append({"event": "start", "step": 0, "total": total, **(start_info or {})})
-    else:
+        append({"event": "start", "step": 0, "total": total, **(start_info or {})})
+    elif writer:
         run.trim(start)
-        run.append({"event": "resume", "step": start, "total": total,
-                    "time": round(elapsed, 3), **(start_info or {})})
+        append({"event": "resume", "step": start, "total": total,
+                "time": round(elapsed, 3), **(start_info or {})})
     t_start = time.perf_counter() - elapsed
     sums: dict[str, float] = {}
     count = 0
@@ -357,9 +365,9 @@ def run_loop(
                     "time": round(time.perf_counter() - t_start, 3)}
             if log_extra is not None:
                 last.update(log_extra(step))
-            run.append(last)
+            append(last)
             sums, count = {}, 0
-        if step % max(1, checkpoint_every) == 0 or step == end:
+        if writer and (step % max(1, checkpoint_every) == 0 or step == end):
             run.save_checkpoint(state_fn(step, time.perf_counter() - t_start))
         if callback is not None:
             callback(step, metrics)
@@ -368,5 +376,5 @@ def run_loop(
         keep = {k: v for k, v in last.items() if k not in ("step", "total", "time")}
         last = {"event": DONE, "step": step, "total": total, "time": round(elapsed, 3),
                 **keep, **(done_extra() if done_extra is not None else {})}
-        run.append(last)
+        append(last)
     return LoopResult(step, total, last, elapsed)

@@ -66,9 +66,19 @@ def lambda_n_at(config: AvatarConfig, step: int, total: int) -> float:
 
 
 
+FRAME_TERMS = ("s2m", "m2s", "normal", "reg_r")
+"""The terms of :func:`batch_loss` that are means over the batch's frames (the others depend
+on the features only)."""
+
+
 def batch_loss(config: AvatarConfig, out: dict[str, torch.Tensor], feats: torch.Tensor,
-               gt: torch.Tensor, gt_n: torch.Tensor, lam_n: float
+               gt: torch.Tensor, gt_n: torch.Tensor, lam_n: float, frame_weight: float = 1.0
                ) -> tuple[torch.Tensor, dict[str, float]]:
+    """The loss of a batch of ``B`` frames and its terms (unweighted).
+
+    ``frame_weight`` scales the :data:`FRAME_TERMS` in the loss (a rank's share of a sharded
+    batch, :func:`fite_core.distributed.shard_frames`); the returned terms stay unweighted.
+    """
     terms = [frame_losses(out["points"][b], out["normals"][b], gt[b], gt_n[b])
              for b in range(gt.shape[0])]
     s2m = torch.stack([t["s2m"] for t in terms]).mean()
@@ -77,8 +87,8 @@ def batch_loss(config: AvatarConfig, out: dict[str, torch.Tensor], feats: torch.
     reg_r = (out["offset"] ** 2).sum(-1).mean()
     reg_c = (out["correction"] ** 2).sum(-1).mean()
     reg_g = (feats ** 2).mean()
-    loss = (config.lambda_p * (s2m + m2s) + lam_n * normal + config.lambda_c_reg * reg_c
-            + config.lambda_r_reg * reg_r + config.lambda_g_reg * reg_g)
+    frame = config.lambda_p * (s2m + m2s) + lam_n * normal + config.lambda_r_reg * reg_r
+    loss = frame_weight * frame + config.lambda_c_reg * reg_c + config.lambda_g_reg * reg_g
     parts = {"s2m": s2m.item(), "m2s": m2s.item(), "normal": normal.item(),
              "reg_r": reg_r.item(), "reg_c": reg_c.item(), "reg_g": reg_g.item()}
     return loss, parts

@@ -7,10 +7,15 @@ Losses per frame (:mod:`fite_core.avatar.losses`); the run folder (:mod:`fite_co
 
 Every random choice of step ``k`` (batch order, scan subsets) derives from ``(seed, k)``, so a
 run resumed from its checkpoint reproduces the uninterrupted run exactly.
+
+Under ``torchrun`` (``WORLD_SIZE > 1``) the same loop trains with ``DistributedDataParallel``
+(:mod:`fite_core.distributed`): each step's batch is sharded across the ranks, the features
+and networks are one DDP module, and rank 0 alone writes the run folder.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,7 +27,7 @@ import torch
 from fite_core.avatar.config import AvatarConfig
 from fite_core.avatar.decode import SubjectState, decode_points
 from fite_core.avatar.features import model_point_index
-from fite_core.avatar.losses import batch_loss, lambda_n_at, lr_factor
+from fite_core.avatar.losses import FRAME_TERMS, batch_loss, lambda_n_at, lr_factor
 from fite_core.avatar.mesh_mask import (
     MESH_MASK_FILE,
     MeshMaskConfig,
@@ -34,6 +39,17 @@ from fite_core.avatar.networks import GEOM_CHANNELS, make_nets
 from fite_core.avatar.posmap import PosmapConfig
 from fite_core.data.subject import SubjectFrames, load_subject_frames
 from fite_core.device import resolve_device, resolve_precision
+from fite_core.distributed import (
+    DistContext,
+    LauncherStop,
+    context_from_env,
+    no_buffer_sync,
+    reduce_metrics,
+    set_batch_share,
+    shard_frames,
+    stop_on_sigterm,
+    use_global_batch_norm,
+)
 from fite_core.errors import FiteError
 from fite_core.fileio import load_config, save_config
 from fite_core.runs import LoopResult, RunFolder, run_loop
@@ -66,15 +82,42 @@ def total_steps(config: AvatarConfig, sizes: list[int]) -> int:
     return int(config.epochs) * batches_per_epoch(sizes, config.batch_size)
 
 
+class StepModel(torch.nn.Module):
+    """The networks and every subject's features as one module whose forward is a step's
+    loss: what ``DistributedDataParallel`` wraps under ``torchrun``."""
+
+    def __init__(self, trainer: Trainer) -> None:
+        super().__init__()
+        self.nets = trainer.nets
+        self.features = trainer.features
+        self.trainer = [trainer]  # a list: not a submodule
+
+    def forward(self, s: int, poses: torch.Tensor, transl: torch.Tensor, gt: torch.Tensor,
+                gt_n: torch.Tensor, lam_n: float, frame_weight: float
+                ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Loss of subject ``s``'s frames (``poses [B,72]``, ``transl [B,3]``, scan points
+        and normals ``[B,M,3]``) and its terms (:func:`~fite_core.avatar.losses.batch_loss`)."""
+        tr = self.trainer[0]
+        out = decode_points(self.nets, tr.states[s], self.features[s], poses, transl,
+                            dtype=tr.dtype)
+        return batch_loss(tr.config, out, self.features[s], gt, gt_n, lam_n, frame_weight)
+
+
 class Trainer:
-    """Holds a model under training: networks, per-subject features, optimiser."""
+    """Holds a model under training: networks, per-subject features, optimiser.
+
+    ``dist``: this process's rank in a ``torchrun`` job (default: a plain process). With more
+    than one rank, the batch norms of the U-Nets and the decoder take the whole global
+    batch's statistics and :attr:`model` is the DDP-wrapped :class:`StepModel`.
+    """
 
     def __init__(self, config: AvatarConfig, run_dir: Path, subjects: list[dict[str, str]],
                  templates: list[ClothedTemplate], device: torch.device,
-                 train_networks: bool = True) -> None:
+                 train_networks: bool = True, dist: DistContext | None = None) -> None:
         self.config = config
         self.run_dir = run_dir
         self.subjects = subjects
+        self.dist = dist or DistContext()
         self.device = device
         self.train_networks = train_networks
         self.dtype = resolve_precision(config.precision, device)
@@ -90,6 +133,16 @@ class Trainer:
             f = torch.randn(len(idx), GEOM_CHANNELS, generator=gen) * config.feature_init_std
             self.features.append(torch.nn.Parameter(f.to(device)))
         self.make_optimizer()
+        self.model: torch.nn.Module = StepModel(self)
+        if self.dist.active:
+            # the correction MLP sees the same features on every rank: its norms stay local
+            use_global_batch_norm(self.nets.unets)
+            use_global_batch_norm(self.nets.decoder)
+            from torch.nn.parallel import DistributedDataParallel
+
+            self.model = DistributedDataParallel(
+                self.model, device_ids=[device.index] if device.type == "cuda" else None,
+                find_unused_parameters=len(self.features) > 1, **no_buffer_sync())
         self.step = 0
         self.elapsed = 0.0
 
@@ -135,20 +188,23 @@ class Trainer:
         cfg = self.config
         rng = np.random.default_rng([cfg.seed, 2, self.step])
         d = data[s]
+        n_scan = d.points.shape[1]
+        sel = rng.choice(n_scan, size=cfg.scan_points, replace=False) \
+            if 0 < cfg.scan_points < n_scan else None
+        frames, weight = shard_frames(frames, self.dist)
         gt = d.points[frames]
         gt_n = d.normals[frames]
-        if 0 < cfg.scan_points < gt.shape[1]:
-            sel = rng.choice(gt.shape[1], size=cfg.scan_points, replace=False)
+        if sel is not None:
             gt, gt_n = gt[:, sel], gt_n[:, sel]
         dev = self.device
         self.nets.train(self.train_networks)
         poses = torch.as_tensor(d.poses[frames], device=dev)
         transl = torch.as_tensor(d.transl[frames], device=dev)
-        out = decode_points(self.nets, self.states[s], self.features[s], poses, transl,
-                            dtype=self.dtype)
         lam_n = lambda_n_at(cfg, self.step, total)
-        loss, parts = batch_loss(cfg, out, self.features[s], torch.as_tensor(gt, device=dev),
-                                 torch.as_tensor(gt_n, device=dev), lam_n)
+        if self.dist.active:
+            set_batch_share(self.nets, weight)
+        loss, parts = self.model(s, poses, transl, torch.as_tensor(gt, device=dev),
+                                 torch.as_tensor(gt_n, device=dev), lam_n, weight)
         if not torch.isfinite(loss):
             raise FiteError("training diverged (non-finite loss)", path=self.run_dir,
                             field="loss", found=str(loss.item()), expected="a finite loss")
@@ -156,22 +212,29 @@ class Trainer:
         for group, base in zip(self.optim.param_groups, self.base_lrs, strict=True):
             group["lr"] = base * factor
         self.optim.zero_grad(set_to_none=True)
-        loss.backward()
+        loss.backward()  # under DDP: the gradients are averaged over the ranks here
         self.optim.step()
         self.step += 1
-        return {"loss": loss.item(), **parts}
+        if not self.dist.active:
+            return {"loss": loss.item(), **parts}
+        parts = reduce_metrics(parts, FRAME_TERMS, weight, self.dist)
+        total_loss = (cfg.lambda_p * (parts["s2m"] + parts["m2s"]) + lam_n * parts["normal"]
+                      + cfg.lambda_r_reg * parts["reg_r"] + cfg.lambda_c_reg * parts["reg_c"]
+                      + cfg.lambda_g_reg * parts["reg_g"])
+        return {"loss": total_loss, **parts}
 
 
-def copy_templates(run_dir: Path, template_paths: list[Path], names: list[str]) -> list[str]:
+def copy_templates(run_dir: Path, template_paths: list[Path], names: list[str],
+                   write: bool = True) -> list[str]:
     """Copy each subject's template into ``RUN/templates/`` (a run is self-contained);
-    returns the paths relative to the run."""
+    returns the paths relative to the run (``write`` False: only the paths)."""
     rel = []
-    (run_dir / "templates").mkdir(parents=True, exist_ok=True)
+    if write:
+        (run_dir / "templates").mkdir(parents=True, exist_ok=True)
     for i, (p, name) in enumerate(zip(template_paths, names, strict=True)):
         dst = run_dir / "templates" / f"{i}_{name}.npz"
-        tpl = ClothedTemplate.load(p)
-        if not dst.exists():
-            tpl.save(dst)
+        if write and not dst.exists():
+            ClothedTemplate.load(p).save(dst)
         rel.append(str(dst.relative_to(run_dir)))
     return rel
 
@@ -180,21 +243,26 @@ def copy_templates(run_dir: Path, template_paths: list[Path], names: list[str]) 
 
 def open_run(run: RunFolder, config: AvatarConfig, subjects: list[dict[str, str]],
              template_paths: list[Path], device: torch.device, train_networks: bool,
-             resume: bool) -> tuple[Trainer, dict[str, Any] | None]:
+             resume: bool, dist: DistContext | None = None
+             ) -> tuple[Trainer, dict[str, Any] | None]:
     """A :class:`Trainer` for ``run`` and the checkpoint it continues from (None: a new run,
-    or ``resume`` False). A checkpoint of another configuration is an error."""
+    or ``resume`` False). A checkpoint of another configuration is an error. Only the
+    writing rank (:attr:`DistContext.writer`) writes into ``run``."""
+    dist = dist or DistContext()
     ck = run.load_checkpoint(CHECKPOINT_FORMAT) if resume else None
     if ck is not None:
         run.check_resume(ck.get("config", {}), dataclasses.asdict(config), RESUME_FREE)
-    run.path.mkdir(parents=True, exist_ok=True)
-    rel = copy_templates(run.path, template_paths, [s["name"] for s in subjects])
+    if dist.writer:
+        run.path.mkdir(parents=True, exist_ok=True)
+    rel = copy_templates(run.path, template_paths, [s["name"] for s in subjects], dist.writer)
     for s, r in zip(subjects, rel, strict=True):
         s["template"] = r
-    templates = [ClothedTemplate.load(run.path / r) for r in rel]
-    trainer = Trainer(config, run.path, subjects, templates, device, train_networks)
+    templates = [ClothedTemplate.load(p) for p in template_paths]
+    trainer = Trainer(config, run.path, subjects, templates, device, train_networks, dist)
     if ck is not None:
         trainer.load_state(ck)
-    save_config(config, run.config_path)
+    if dist.writer:
+        save_config(config, run.config_path)
     return trainer, ck
 
 
@@ -214,7 +282,18 @@ def run_training(run: RunFolder, trainer: Trainer, data: list[SubjectFrames],
             epoch_cache.clear()
             epoch_cache[epoch] = epoch_batches(sizes, cfg.batch_size, cfg.seed, epoch)
         subject, frames = epoch_cache[epoch][pos]
-        return trainer.train_step(data, subject, frames, total)
+        if not trainer.dist.active:
+            return trainer.train_step(data, subject, frames, total)
+        try:
+            with stop_on_sigterm(trainer.dist):
+                return trainer.train_step(data, subject, frames, total)
+        except (RuntimeError, LauncherStop, torch.distributed.DistError) as exc:
+            raise FiteError(
+                f"rank {trainer.dist.rank} of {trainer.dist.world} stopped at step {s + 1}: "
+                "another rank failed or the launcher ended the job; the last checkpoint in "
+                "the run folder is intact, so the same command resumes from it (with any "
+                "number of ranks)", path=run.checkpoint_path,
+                found=f"{type(exc).__name__}: {exc}".strip()) from exc
 
     def state_fn(step: int, elapsed: float) -> dict[str, Any]:
         trainer.elapsed = elapsed
@@ -226,7 +305,8 @@ def run_training(run: RunFolder, trainer: Trainer, data: list[SubjectFrames],
     return run_loop(run, start=trainer.step, total=total, step_fn=step_fn, state_fn=state_fn,
                     log_every=cfg.log_every, checkpoint_every=cfg.checkpoint_every,
                     desc="avatar", elapsed=trainer.elapsed, stop_after=stop_after,
-                    log_extra=log_extra, progress=progress)
+                    log_extra=log_extra, progress=progress and trainer.dist.writer,
+                    writer=trainer.dist.writer)
 
 
 def train_avatar(
@@ -248,14 +328,21 @@ def train_avatar(
         raise FiteError("one template per subject", field="--template",
                         expected=f"{len(subject_dirs)} templates", found=str(len(template_paths)))
     run = RunFolder(out)
-    with run.lock():
-        data = [load_subject_frames(d, "train") for d in subject_dirs]
-        subjects = [{"name": d.name, "root": str(Path(p).resolve())}
-                    for d, p in zip(data, subject_dirs, strict=True)]
-        trainer, _ = open_run(run, config, subjects, [Path(p) for p in template_paths],
-                              resolve_device(device), True, resume)
-        result = run_training(run, trainer, data, stop_after, progress)
-        finish_run(run, result, data, device)
+    dev = resolve_device(device)
+    dist = context_from_env(dev)
+    dev = dist.device(dev)
+    try:
+        with run.lock() if dist.writer else contextlib.nullcontext():
+            data = [load_subject_frames(d, "train") for d in subject_dirs]
+            subjects = [{"name": d.name, "root": str(Path(p).resolve())}
+                        for d, p in zip(data, subject_dirs, strict=True)]
+            trainer, _ = open_run(run, config, subjects, [Path(p) for p in template_paths],
+                                  dev, True, resume, dist)
+            result = run_training(run, trainer, data, stop_after, progress)
+            if dist.writer:
+                finish_run(run, result, data, dev)
+    finally:
+        dist.close()
     return result.record
 
 
