@@ -3,8 +3,9 @@
     .venv/bin/python tools/figure_avatar.py --avatar runs/demo/avatar_run \
         --subject runs/demo/dress --split test --frames 30,40 --out docs/images/avatar_mesh.png
 
-Each column is one frame of the subject's split: the simulated scan, FITE's points and the
-mesh output (faces the mesh mask keeps), seen from the front.
+Each frame of the subject's split takes three columns: the simulated scan, FITE's points and
+the mesh output (faces the mesh mask keeps), seen from the front. Several avatars
+(``--avatar A,B --labels before,after``) give one row each.
 """
 
 from __future__ import annotations
@@ -58,27 +59,34 @@ def main() -> None:
     from fite_core.data.subject import load_subject_frames
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--avatar", required=True, type=Path)
+    ap.add_argument("--avatar", required=True,
+                    help="avatar run folder(s), comma-separated: one row each")
+    ap.add_argument("--labels", default="", help="row labels, comma-separated")
     ap.add_argument("--subject", required=True, type=Path)
     ap.add_argument("--split", default="test")
     ap.add_argument("--frames", default="30,40")
     ap.add_argument("--out", required=True, type=Path)
     args = ap.parse_args()
-    av = Avatar.load(args.avatar)
+    runs = [Path(p) for p in args.avatar.split(",") if p]
+    labels = [t for t in args.labels.split(",") if t] or [str(r) for r in runs]
     data = load_subject_frames(args.subject, args.split)
     frames = [int(f) for f in args.frames.split(",")]
-    fig = plt.figure(figsize=(2.4 * len(frames) * 3, 4.8))
-    for c, i in enumerate(frames):
-        pose, transl = data.poses[i:i + 1], data.transl[i:i + 1]
-        pts, nrm = av.pose(pose, transl)
-        mv = av.pose_mesh(pose, transl)[0]
-        centre = data.points[i].mean(0)
-        cols = 3 * len(frames)
-        draw_panel(fig, 1, cols, 3 * c + 1, f"scan, frame {i}", centre, data.points[i],
-                   data.normals[i])
-        draw_panel(fig, 1, cols, 3 * c + 2, f"FITE points, frame {i}", centre, pts[0], nrm[0])
-        draw_panel(fig, 1, cols, 3 * c + 3, f"mesh output, frame {i}", centre,
-                   mesh=(mv, av.mesh_faces))
+    rows, cols = len(runs), 3 * len(frames)
+    fig = plt.figure(figsize=(2.4 * cols, 4.8 * rows))
+    for r, (run, label) in enumerate(zip(runs, labels, strict=True)):
+        av = Avatar.load(run)
+        for c, i in enumerate(frames):
+            pose, transl = data.poses[i:i + 1], data.transl[i:i + 1]
+            pts, nrm = av.pose(pose, transl)
+            mv = av.pose_mesh(pose, transl)[0]
+            centre = data.points[i].mean(0)
+            base = r * cols + 3 * c
+            draw_panel(fig, rows, cols, base + 1, f"scan, frame {i}", centre, data.points[i],
+                       data.normals[i])
+            draw_panel(fig, rows, cols, base + 2, f"{label}: {pts.shape[1]} points", centre,
+                       pts[0], nrm[0])
+            draw_panel(fig, rows, cols, base + 3, f"{label}: mesh", centre,
+                       mesh=(mv, av.mesh_faces))
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.95, wspace=0)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=110, bbox_inches="tight")

@@ -239,7 +239,8 @@ def main() -> None:
     p.add_argument("--prior", type=Path, required=True)
     p.add_argument("--work", type=Path, required=True)
     p.add_argument("--scans", default="1,3,10")
-    p.add_argument("--profile", default="cpu")
+    p.add_argument("--profile", default="draft",
+                   help="stage two of the avatars and the reference; stage one: cpu")
     p.add_argument("--stage", default="all",
                    choices=("fit", "avatars", "reference", "score", "all"))
     p.add_argument("--write-results", action="store_true")

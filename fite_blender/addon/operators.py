@@ -35,6 +35,7 @@ JOINT_ITEMS = [(n, n, f"SMPL joint {i}") for i, n in enumerate((
     "spine3", "L_foot", "R_foot", "neck", "L_collar", "R_collar", "head", "L_shoulder",
     "R_shoulder", "L_elbow", "R_elbow", "L_wrist", "R_wrist", "L_hand", "R_hand"))]
 PROFILE_ITEMS = [("tiny", "Tiny", "seconds; smoke tests"),
+                 ("draft", "Draft", "2 000 points in a few minutes on a CPU"),
                  ("cpu", "CPU", "the best result in about half an hour on a CPU"),
                  ("paper", "Paper", "the published settings (GPU)")]
 MODE_ITEMS = [("POINTS", "Points", "the avatar's point cloud, rendered as small spheres"),

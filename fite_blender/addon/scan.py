@@ -139,9 +139,10 @@ class FiteScanSettings(bpy.types.PropertyGroup):
                                description="where Make Avatar builds the avatar (a stopped "
                                            "one there is resumed)")
     avatar_profile: EnumProperty(
-        name="Quality", default="cpu",
-        items=[("tiny", "Draft", "seconds: a rough avatar to try the steps"),
-               ("cpu", "CPU", "minutes on a laptop CPU: the default"),
+        name="Quality", default="draft",
+        items=[("tiny", "Test", "seconds: a rough avatar to try the steps"),
+               ("draft", "Draft", "minutes on a laptop CPU: the default"),
+               ("cpu", "CPU", "twice the feature steps on more scan points"),
                ("paper", "Paper", "the published sizes (hours without a GPU)")])
     prior_dir: StringProperty(name="Prior", subtype="DIR_PATH", options=PATH_OPTIONS,
                               description="a stage-two run trained on other subjects; empty "

@@ -42,6 +42,7 @@ class DemoRecipe:
     template_profile: str = "cpu"
     template_points: int = 20000
     avatar_profile: str = "cpu"
+    precision: str = "auto"
     holdout_points: int = 5000
 
 
@@ -121,7 +122,8 @@ def retrain(work: Path, out_dir: Path, recipe: DemoRecipe | None = None) -> dict
           "--points", str(recipe.template_points)]),
         ("avatar_train", a_run / "done",
          ["avatar", "train", "--subjects", str(subject), "--template", str(template),
-          "--profile", recipe.avatar_profile, "--out", str(a_run)]),
+          "--profile", recipe.avatar_profile, "--precision", recipe.precision,
+          "--out", str(a_run)]),
     ]
     timings = run_steps(steps)
     export_avatar(a_run, subject, out_dir, recipe)

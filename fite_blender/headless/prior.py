@@ -53,7 +53,7 @@ class PriorRecipe:
     seed: int = 0
     template_profile: str = "cpu"
     template_points: int = 20000
-    avatar_profile: str = "cpu"
+    avatar_profile: str = "draft"
     steps: int = 1200
     precision: str = "auto"
     exclude: tuple[str, ...] = ()

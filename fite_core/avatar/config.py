@@ -61,23 +61,39 @@ class AvatarConfig:
 
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
-    # the best one-subject avatar in about 30 minutes on 2 CPU cores
-    # (posmaps 64x64 with 6 downsamplings, 2000 points, larger learning rates and an earlier
-    # normal-loss switch and a cosine learning-rate tail for the short schedule; 300 steps take
-    # about 7 minutes on 2 cores)
-    "cpu": {"profile": "cpu", "resolution": 64, "unet_depth": 6, "num_points": 2000,
-            "scan_points": 3000, "epochs": 0, "steps": 300, "lr_net": 1e-3, "lr_feat": 1e-3,
+    # the best one-subject avatar in about half an hour on 2 CPU cores: 8 000 points, posmaps
+    # 128x128 with 7 downsamplings, 600 steps, larger learning rates, an earlier normal-loss
+    # switch and a cosine learning-rate tail for the short schedule (2.1 s per step in
+    # float32 on 2 cores without bf16: 21 minutes; bf16 where the CPU has AMX)
+    "cpu": {"profile": "cpu", "resolution": 128, "unet_depth": 7, "num_points": 8000,
+            "scan_points": 10000, "epochs": 0, "steps": 600, "lr_net": 1e-3, "lr_feat": 1e-3,
             "lr_decay": 0.5, "normal_start": 0.3, "checkpoint_every": 20, "log_every": 5},
+    # minutes: 2 000 points, 64x64 posmaps with 6 downsamplings, 300 steps (about 5 minutes
+    # on 2 cores); the shipped prior and the scan avatars' feature fits use it
+    "draft": {"profile": "draft", "resolution": 64, "unet_depth": 6, "num_points": 2000,
+              "scan_points": 3000, "epochs": 0, "steps": 300, "lr_net": 1e-3, "lr_feat": 1e-3,
+              "lr_decay": 0.5, "normal_start": 0.3, "checkpoint_every": 20, "log_every": 5},
     # seconds, for tests and smoke runs
     "tiny": {"profile": "tiny", "resolution": 32, "unet_depth": 5, "unet_width": 4,
              "decoder_width": 32, "num_points": 300, "scan_points": 400, "batch_size": 2,
              "epochs": 0, "steps": 6, "checkpoint_every": 3, "log_every": 1},
 }
 
+STAGE_ONE_PROFILES: dict[str, str] = {"draft": "cpu"}
+"""Where a command trains both stages under one profile name (``fite eval``, ``fite scan
+avatar``): the stage-one profile a stage-two profile goes with, where the names differ."""
+
+
+def stage_one_profile(name: str) -> str:
+    """The stage-one (and learned-skinning) profile that goes with stage-two profile
+    ``name``: ``draft`` -> ``cpu``, the others their own name."""
+    return STAGE_ONE_PROFILES.get(name, name)
+
 
 
 def profile_config(name: str, **overrides: Any) -> AvatarConfig:
-    """The :class:`AvatarConfig` of profile ``paper``, ``cpu`` or ``tiny`` (plus overrides)."""
+    """The :class:`AvatarConfig` of profile ``paper``, ``cpu``, ``draft`` or ``tiny`` (plus
+    overrides)."""
     if name not in PROFILES:
         raise FiteError("unknown profile", field="profile", expected=f"one of {list(PROFILES)}",
                         found=repr(name))

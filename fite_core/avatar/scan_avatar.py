@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from fite_core.avatar.config import PROFILES, AvatarConfig, profile_config
+from fite_core.avatar.config import PROFILES, AvatarConfig, profile_config, stage_one_profile
 from fite_core.avatar.features import features_from_subjects
 from fite_core.avatar.mesh_mask import MESH_MASK_FILE
 from fite_core.avatar.model import (
@@ -64,15 +64,17 @@ class ScanAvatarConfig:
     """How ``fite scan avatar`` makes an avatar (saved as ``scan_avatar.toml``).
 
     ``prior``: ``default`` (the model shipped in ``fite_core/assets/prior``) or a stage-two
-    run folder trained on other subjects. ``profile``: ``paper``, ``cpu`` or ``tiny`` for
-    stage one and for stage two's schedule. ``points``: template points the avatar uses
-    (0 = as many as the prior's subjects). ``steps``: feature-only steps (0 = the profile's).
-    ``finetune_steps``: steps after those that also train the networks. ``init``: ``prior``
-    (paper A.6) or ``random``. ``precision``: stage two's (``fp32``, ``bf16``, ``auto``).
+    run folder trained on other subjects. ``profile``: stage two's schedule (``draft``,
+    ``cpu``, ``paper`` or ``tiny``; the architecture is the prior's) and stage one's profile
+    (:func:`~fite_core.avatar.config.stage_one_profile`: ``cpu`` for ``draft``).
+    ``points``: template points the avatar uses (0 = as many as the prior's subjects).
+    ``steps``: feature-only steps (0 = the profile's). ``finetune_steps``: steps after those
+    that also train the networks. ``init``: ``prior`` (paper A.6) or ``random``.
+    ``precision``: stage two's (``fp32``, ``bf16``, ``auto``).
     """
 
     prior: str = "default"
-    profile: str = "cpu"
+    profile: str = "draft"
     points: int = 0
     steps: int = 0
     finetune_steps: int = 0
@@ -196,7 +198,8 @@ def make_scan_avatar(subject_dir: str | Path, out: str | Path,
     if not template_path.exists():
         if not RunFolder(stage_one).finished():
             stages.run("stage_one", lambda: train_template(
-                subject_dir, stage_one, template_profile(config.profile, seed=config.seed),
+                subject_dir, stage_one, template_profile(stage_one_profile(config.profile),
+                                                    seed=config.seed),
                 progress=progress), report)
         stages.run("extract", lambda: extract_run(stage_one, template_path, n_points=points),
                    report)

@@ -15,6 +15,8 @@ def _paths(text: str) -> list[Path]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from fite_core.avatar.config import PROFILES
+
     parser = sub.add_parser("avatar", help="stage two: the point avatar (train, eval, "
                                            "bench)")
     asub = parser.add_subparsers(dest="avatar_command", metavar="SUBCOMMAND")
@@ -28,12 +30,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--subjects", required=True, help="subject folder(s), comma-separated")
     tr.add_argument("--template", required=True,
                     help="template .npz per subject (comma-separated) or one for all")
-    tr.add_argument("--profile", default="cpu", choices=("paper", "cpu", "tiny"))
+    tr.add_argument("--profile", default="cpu", choices=tuple(PROFILES),
+                    help="paper (a GPU), cpu (about half an hour on 2 cores), draft "
+                         "(minutes), tiny (tests)")
     tr.add_argument("--out", required=True, type=Path, help="run folder")
     tr.add_argument("--steps", type=int, default=None, help="total optimisation steps")
     tr.add_argument("--points", type=int, default=None,
                     help="template points per subject (0 = all; default from the profile)")
     tr.add_argument("--seed", type=int, default=None)
+    tr.add_argument("--batch-size", type=int, default=None,
+                    help="frames per step (the global batch under torchrun, split across "
+                         "the ranks; default from the profile)")
     tr.add_argument("--precision", default=None, choices=("fp32", "bf16", "auto"),
                     help="the networks' precision in training (default: the profile's, fp32)")
     tr.add_argument("--fresh", action="store_true", help="do not resume; start over")
@@ -111,6 +118,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_train(args: argparse.Namespace) -> int:
     from fite_core.avatar.config import profile_config
     from fite_core.avatar.train import train_avatar
+    from fite_core.distributed import is_rank_zero
 
     over = {}
     if args.steps is not None:
@@ -122,11 +130,18 @@ def cmd_train(args: argparse.Namespace) -> int:
         over["num_points"] = args.points
     if args.seed is not None:
         over["seed"] = args.seed
+    if args.batch_size is not None:
+        if args.batch_size < 1:
+            raise FiteError("batch size must be positive", field="--batch-size",
+                            expected=">= 1", found=str(args.batch_size))
+        over["batch_size"] = args.batch_size
     if args.precision is not None:
         over["precision"] = args.precision
     cfg = profile_config(args.profile, **over)
     rec = train_avatar(_paths(args.subjects), _paths(args.template), args.out, cfg,
                        resume=not args.fresh, progress=not args.quiet)
+    if not is_rank_zero():  # under torchrun, rank 0 reports
+        return 0
     if args.json:
         print_json({"run": str(args.out), "config": dataclasses.asdict(cfg), **rec})
     else:

@@ -19,8 +19,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default="test", choices=("test", "train"),
                    help="frames evaluated (test holds interpolation and extrapolation)")
     p.add_argument("--out", required=True, help="report folder (runs/ inside are reused)")
-    p.add_argument("--profile", default="cpu", choices=("cpu", "paper", "tiny"),
-                   help="training sizes of every stage")
+    p.add_argument("--profile", default="cpu", choices=("cpu", "draft", "paper", "tiny"),
+                   help="training sizes of every stage (draft: stage one's cpu profile, "
+                        "stage two's draft)")
     p.add_argument("--max-frames", type=int, default=0,
                    help="at most N frames per outfit and split kind (0 = all)")
     p.add_argument("--field-resolution", type=int, default=0,

@@ -145,7 +145,8 @@ def register_avatar(ssub: argparse._SubParsersAction) -> None:
                     help="'default' (the shipped prior) or a stage-two run folder")
     av.add_argument("--out", type=Path, required=True, help="the avatar's run folder")
     av.add_argument("--profile", default=d.profile, choices=tuple(PROFILES),
-                    help="stage one's profile and stage two's schedule (default cpu)")
+                    help="stage two's schedule, and stage one's profile (cpu for draft; "
+                         "default draft)")
     av.add_argument("--points", type=int, default=d.points,
                     help="template points the avatar trains (default: the prior's)")
     av.add_argument("--steps", type=int, default=d.steps,

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from fite_core.avatar.config import stage_one_profile
 from fite_core.data.splits import SPLIT_KINDS, frame_kinds
 from fite_core.errors import FiteError
 from fite_core.eval.report import write_report
@@ -61,7 +62,8 @@ PROTOCOLS: tuple[str, ...] = ("point", "paper")
 class EvalConfig:
     """How ``fite eval`` trains and evaluates (saved as ``REPORT_DIR/eval.toml``).
 
-    ``profile`` picks every trainer's profile (``tiny``, ``cpu``, ``paper``); ``split`` the
+    ``profile`` picks every trainer's profile (``tiny``, ``draft``, ``cpu``, ``paper``;
+    ``draft`` trains stage one and the learned skinning as ``cpu``); ``split`` the
     subjects' folder evaluated (``test`` holds interpolation and extrapolation frames);
     ``max_frames`` caps the frames per (outfit, split kind), 0 = all; ``field_resolution``
     0 = the stage-one profile's ``field_resolution``. ``seeds``: every variant is trained
@@ -182,7 +184,7 @@ def diffused_field_path(report_dir: str | Path, body: Any, resolution: int,
 def _template_config(profile: str, seed: int = 0) -> Any:
     from fite_core.template.train import profile_config
 
-    return profile_config(profile, seed=seed)
+    return profile_config(stage_one_profile(profile), seed=seed)
 
 
 
@@ -226,7 +228,8 @@ def prepare_template(subject_dir: str | Path, variant: str, report_dir: str | Pa
 
         if not run_finished(vr.template_run):
             train_template_ls(subject.root, vr.template_run, tcfg,
-                              ls_profile_config(config.profile), progress=progress)
+                              ls_profile_config(stage_one_profile(config.profile)),
+                              progress=progress)
         field: Any = load_learned_field(vr.template_run, body=body)
     else:
         from fite_core.template.train import train_template
@@ -537,7 +540,8 @@ def run_evaluation(subject_dirs: Sequence[str | Path], out_dir: str | Path, conf
     if "FITE-LS" in variants:
         from fite_core.skinning.learned import ls_profile_config
 
-        ls, tcfg = ls_profile_config(config.profile), _template_config(config.profile)
+        ls = ls_profile_config(stage_one_profile(config.profile))
+        tcfg = _template_config(config.profile)
         notes.append(f"FITE-LS: stage one for {ls.steps or tcfg.steps} steps of "
                      f"{ls.points_per_frame or tcfg.points_per_frame} points per frame, "
                      "re-searching correspondences under the learned field every step; "

@@ -311,10 +311,12 @@ def test_live_avatar_follows_pose_and_caches(env):
         got_n = np.empty(pts.size, np.float32)
         obj.data.attributes["fite_normal"].data.foreach_get("vector", got_n)
         assert np.abs(got_n.reshape(-1, 3) - nrm).max() < 2e-3
-    # the points really render: the evaluated object is a point cloud of the same points
+    # the points really render: the evaluated object yields a point cloud of the same points
+    # (read through the depsgraph's instances, which Blender 4.2 and 5.0 both have)
     dg = bpy.context.evaluated_depsgraph_get()
-    geo = obj.evaluated_get(dg).evaluated_geometry()
-    assert geo.pointcloud is not None and len(geo.pointcloud.points) == len(pts)
+    clouds = [len(inst.object.data.points) for inst in dg.object_instances
+              if inst.object.original == obj and inst.object.type == "POINTCLOUD"]
+    assert clouds == [len(pts)]
     misses = live.misses
     scene.frame_set(3)
     assert live.misses == misses and live.hits >= 1  # scrubbing back: from the cache

@@ -1,0 +1,35 @@
+"""Stage two's profiles: what ``cpu`` and ``draft`` train, and which stage-one profile goes
+with each where one name trains both stages."""
+
+import dataclasses
+
+import pytest
+
+from fite_core.avatar.config import PROFILES, profile_config, stage_one_profile
+from fite_core.errors import FiteError
+
+
+def test_cpu_is_the_dense_profile_and_draft_the_small_one():
+    cpu, draft = profile_config("cpu"), profile_config("draft")
+    assert (cpu.num_points, cpu.resolution, cpu.unet_depth, cpu.steps) == (8000, 128, 7, 600)
+    assert (draft.num_points, draft.resolution, draft.unet_depth, draft.steps) == \
+        (2000, 64, 6, 300)
+    # the same schedule shape: learning rates, tail, normal-loss switch
+    for key in ("lr_net", "lr_feat", "lr_decay", "normal_start", "batch_size"):
+        assert getattr(cpu, key) == getattr(draft, key)
+    assert all(profile_config(name).profile == name for name in PROFILES)
+    assert profile_config("cpu").resolution % 2 ** profile_config("cpu").unet_depth == 0
+
+
+def test_draft_trains_stage_one_as_cpu():
+    from fite_core.eval.variants import _template_config
+    from fite_core.skinning.learned import ls_profile_config
+    from fite_core.template.config import profile_config as template_profile
+
+    assert stage_one_profile("draft") == "cpu"
+    assert [stage_one_profile(n) for n in ("cpu", "paper", "tiny")] == ["cpu", "paper", "tiny"]
+    tcfg = _template_config("draft")
+    assert dataclasses.asdict(tcfg) == dataclasses.asdict(template_profile("cpu"))
+    ls_profile_config(stage_one_profile("draft"))  # exists
+    with pytest.raises(FiteError, match="unknown profile"):
+        template_profile("draft")
