@@ -23,7 +23,8 @@ from fite_core.progress import progress
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    parser = sub.add_parser("data", help="training data: check a subject folder")
+    parser = sub.add_parser("data", help="training data: check a subject folder, import the "
+                                         "paper's")
     dsub = parser.add_subparsers(dest="data_command", metavar="SUBCOMMAND")
     dsub.required = True
     check = dsub.add_parser(
@@ -42,6 +43,47 @@ def register(sub: argparse._SubParsersAction) -> None:
     check.add_argument("--seed", type=int, default=0)
     check.add_argument("--quiet", action="store_true", help="no progress bar")
     check.set_defaults(func=cmd_check)
+
+    imp = dsub.add_parser(
+        "import", help="the paper's data (the FITE layout) as a subject folder",
+        description="Read one subject of the reference code's layout: ROOT/data_scans/NAME/"
+                    "{train,test}/*.npz, ROOT/data_templates/NAME/NAME_minimal_tpose.ply and "
+                    "ROOT/data_templates/gender_list.yaml. Validates every frame, fits the "
+                    "body's shape to the minimal T-pose (refused above 5 mm mean residual), "
+                    "links the frames (or copies them) and writes subject.toml, splits.toml "
+                    "and import.toml. Prints the report (frames, shape, residual, seconds "
+                    "per frame).")
+    imp.add_argument("root", type=Path, help="the layout's root folder")
+    imp.add_argument("--from", dest="layout", default="fite", choices=("fite",),
+                     help="the layout (fite: the FITE reference code's)")
+    imp.add_argument("--subject", required=True, help="subject NAME in the layout")
+    imp.add_argument("--body", default="open",
+                     help="open, an SMPL .pkl/.npz, or a folder of them (picked by gender)")
+    imp.add_argument("--out", required=True, type=Path, help="the new subject folder")
+    imp.add_argument("--split-like", default="official", choices=("official", "paper"),
+                     help="official: the layout's train/test; paper: train on every second "
+                          "official train frame, the rest held out (docs/design.md §6.10)")
+    imp.add_argument("--copy", action="store_true", help="copy the frames instead of linking")
+    imp.add_argument("--quiet", action="store_true", help="no progress bar")
+    imp.add_argument("--json", action="store_true", help="print the report as one JSON line")
+    imp.set_defaults(func=cmd_import)
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    from fite_core.data.paper_layouts import FiteImportConfig, import_fite_layout
+
+    cfg = FiteImportConfig(root=str(args.root), subject=args.subject, body=str(args.body),
+                           split=args.split_like, copy=args.copy)
+    report = import_fite_layout(cfg, args.out, progress=not args.quiet)
+    if args.json:
+        print_json(report)
+    else:
+        f = report["frames"]
+        print(f"imported {report['name']} ({report['gender']}) into {report['subject']}: "
+              f"{f['train']} train + {f['test']} test frames of {report['points']} points, "
+              f"body residual {report['body_residual_mm']:.2f} mm, "
+              f"{report['seconds_per_frame']:.3f} s per frame")
+    return 0
 
 
 def _outer_indices(count: int, max_frames: int) -> set[int]:
