@@ -2,8 +2,9 @@
 
 For every frame of a range: set the frame (the live handler poses the avatar), read the
 object's vertices (object space = body space) and normals, and append them to a PC2 point
-cache written frame by frame (:class:`fite_core.geometry.pointcache.PC2Writer`: memory stays
-flat however long the range). At the end a copy of the object, with no handler, plays the
+cache written frame by frame (:class:`fite_core.geometry.pointcache.PC2Writer`), and the
+live avatar's frame cache is held to one frame while the bake runs, so memory stays flat
+however long the range. At the end a copy of the object, with no handler, plays the
 cache through a Mesh Cache modifier; optionally one PLY per frame (points + normals) and an
 Alembic file of the baked copy.
 
@@ -33,6 +34,7 @@ from .avatar_object import (
     UID_PROP,
     add_points_modifier,
     is_avatar_object,
+    live_avatar,
     points_radius,
 )
 
@@ -126,6 +128,15 @@ class BakeJob:
         self.usd_path = self.directory / f"{stem}.usdc"
         self._writer: Any = None
         self._first: tuple[np.ndarray, np.ndarray | None] | None = None
+        # a bake visits each frame once: keep the live cache from filling with them
+        self._live = live_avatar(obj)
+        self._cache_cap = None if self._live is None else self._live.max_cache_bytes
+        if self._live is not None:
+            self._live.max_cache_bytes = 0
+
+    def _restore_cache(self) -> None:
+        if self._live is not None and self._cache_cap is not None:
+            self._live.max_cache_bytes = self._cache_cap
 
     @property
     def total(self) -> int:
@@ -157,6 +168,7 @@ class BakeJob:
         if self.done == 0:
             if self._writer is not None:
                 self._writer.abort()
+            self._restore_cache()
             self.scene.frame_set(self.frame_before)
             return None
         return self._finalize(cancelled=True)
@@ -183,6 +195,7 @@ class BakeJob:
         if self.settings.usd:
             export_usd(baked, str(self.usd_path), self.settings.frame_start, end)
             usd = str(self.usd_path)
+        self._restore_cache()  # after the exports, which step through the frames too
         self.scene.frame_set(self.frame_before)
         return BakeResult(baked.name, str(self.pc2_path), self.done, len(self._first[0]),
                           str(self.ply_dir) if self.settings.ply else "", abc, cancelled, usd)

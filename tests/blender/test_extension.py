@@ -416,9 +416,15 @@ def test_bake_pc2(env):
     from fite_core.geometry.pointcache import read_pc2
 
     bake_dir = env["tmp"] / "bake"
+    live = sys.modules[PKG + ".avatar_object"].live_avatar(
+        bpy.context.scene.objects[env["avatar_obj"]])
+    live.clear()
+    cap = live.max_cache_bytes
     res = bpy.ops.fite.bake(object=env["avatar_obj"], directory=str(bake_dir), frame_start=2,
                             frame_end=6, name="Baked", ply=True, alembic=True)
     assert res == {"FINISHED"}
+    # the bake streams: the live cache kept at most a frame or two, and has its cap back
+    assert len(live.cache) <= 2 and live.max_cache_bytes == cap
     frames = read_pc2(bake_dir / "Baked.pc2")
     assert frames.shape[0] == 5
     for i, f in enumerate(range(2, 7)):
