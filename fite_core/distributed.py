@@ -62,6 +62,11 @@ class DistContext:
             return torch.device("cuda", self.local_rank)
         return requested
 
+    def barrier(self) -> None:
+        """Wait for every rank (nothing in a plain process)."""
+        if self.active:
+            torch.distributed.barrier()
+
     def close(self) -> None:
         """Leave the process group when :func:`context_from_env` joined it."""
         if self.owns_group and torch.distributed.is_initialized():

@@ -257,7 +257,8 @@ def open_run(run: RunFolder, config: AvatarConfig, subjects: list[dict[str, str]
     rel = copy_templates(run.path, template_paths, [s["name"] for s in subjects], dist.writer)
     for s, r in zip(subjects, rel, strict=True):
         s["template"] = r
-    templates = [ClothedTemplate.load(p) for p in template_paths]
+    dist.barrier()  # rank 0 has copied the templates: every rank reads the run's own
+    templates = [ClothedTemplate.load(run.path / r) for r in rel]
     trainer = Trainer(config, run.path, subjects, templates, device, train_networks, dist)
     if ck is not None:
         trainer.load_state(ck)
