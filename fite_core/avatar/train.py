@@ -342,6 +342,7 @@ def train_avatar(
             result = run_training(run, trainer, data, stop_after, progress)
             if dist.writer:
                 finish_run(run, result, data, dev)
+        dist.barrier()  # every rank leaves the group together (gloo aborts a rank otherwise)
     finally:
         dist.close()
     return result.record
