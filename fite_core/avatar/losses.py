@@ -12,6 +12,7 @@ gradients through the chosen pairs):
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 
@@ -71,6 +72,16 @@ FRAME_TERMS = ("s2m", "m2s", "normal", "reg_r")
 on the features only)."""
 
 
+def weighted_loss(config: AvatarConfig, terms: dict, lam_n: float, frame_weight: float = 1.0
+                  ) -> Any:
+    """The loss from its terms (tensors or floats): the :data:`FRAME_TERMS` part scaled by
+    ``frame_weight``, plus the feature regularisers."""
+    frame = (config.lambda_p * (terms["s2m"] + terms["m2s"]) + lam_n * terms["normal"]
+             + config.lambda_r_reg * terms["reg_r"])
+    return frame_weight * frame + config.lambda_c_reg * terms["reg_c"] + \
+        config.lambda_g_reg * terms["reg_g"]
+
+
 def batch_loss(config: AvatarConfig, out: dict[str, torch.Tensor], feats: torch.Tensor,
                gt: torch.Tensor, gt_n: torch.Tensor, lam_n: float, frame_weight: float = 1.0
                ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -87,8 +98,8 @@ def batch_loss(config: AvatarConfig, out: dict[str, torch.Tensor], feats: torch.
     reg_r = (out["offset"] ** 2).sum(-1).mean()
     reg_c = (out["correction"] ** 2).sum(-1).mean()
     reg_g = (feats ** 2).mean()
-    frame = config.lambda_p * (s2m + m2s) + lam_n * normal + config.lambda_r_reg * reg_r
-    loss = frame_weight * frame + config.lambda_c_reg * reg_c + config.lambda_g_reg * reg_g
+    loss = weighted_loss(config, {"s2m": s2m, "m2s": m2s, "normal": normal, "reg_r": reg_r,
+                                  "reg_c": reg_c, "reg_g": reg_g}, lam_n, frame_weight)
     parts = {"s2m": s2m.item(), "m2s": m2s.item(), "normal": normal.item(),
              "reg_r": reg_r.item(), "reg_c": reg_c.item(), "reg_g": reg_g.item()}
     return loss, parts

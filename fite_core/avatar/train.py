@@ -27,7 +27,13 @@ import torch
 from fite_core.avatar.config import AvatarConfig
 from fite_core.avatar.decode import SubjectState, decode_points
 from fite_core.avatar.features import model_point_index
-from fite_core.avatar.losses import FRAME_TERMS, batch_loss, lambda_n_at, lr_factor
+from fite_core.avatar.losses import (
+    FRAME_TERMS,
+    batch_loss,
+    lambda_n_at,
+    lr_factor,
+    weighted_loss,
+)
 from fite_core.avatar.mesh_mask import (
     MESH_MASK_FILE,
     MeshMaskConfig,
@@ -218,10 +224,7 @@ class Trainer:
         if not self.dist.active:
             return {"loss": loss.item(), **parts}
         parts = reduce_metrics(parts, FRAME_TERMS, weight, self.dist)
-        total_loss = (cfg.lambda_p * (parts["s2m"] + parts["m2s"]) + lam_n * parts["normal"]
-                      + cfg.lambda_r_reg * parts["reg_r"] + cfg.lambda_c_reg * parts["reg_c"]
-                      + cfg.lambda_g_reg * parts["reg_g"])
-        return {"loss": total_loss, **parts}
+        return {"loss": float(weighted_loss(cfg, parts, lam_n)), **parts}
 
 
 def copy_templates(run_dir: Path, template_paths: list[Path], names: list[str],

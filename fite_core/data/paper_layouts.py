@@ -216,12 +216,10 @@ def import_fite_layout(config: FiteImportConfig, out: str | Path, progress: bool
 
     # every frame is validated before anything is written
     num_points = None
-    checked = []
     all_paths = official["train"] + official["test"]
     for p in progress_bar(all_paths, "check frames", quiet=not progress):
         frame = frame_from_arrays(load_frame_arrays(p), p, num_points=num_points)
         num_points = len(frame.scan_pc)
-        checked.append(p)
     if config.split == "paper":
         layout = {"train": official["train"][::2],
                   "test": official["train"][1::2] + official["test"]}
@@ -262,4 +260,4 @@ def import_fite_layout(config: FiteImportConfig, out: str | Path, progress: bool
             "body_residual_max_mm": round(res_max * 1e3, 3),
             "frames": {k: len(v) for k, v in layout.items()}, "points": num_points,
             "split": config.split, "linked": not config.copy,
-            "seconds": round(seconds, 3), "seconds_per_frame": round(seconds / len(checked), 4)}
+            "seconds": round(seconds, 3), "seconds_per_frame": round(seconds / len(all_paths), 4)}
