@@ -45,44 +45,80 @@ def register(sub: argparse._SubParsersAction) -> None:
     check.set_defaults(func=cmd_check)
 
     imp = dsub.add_parser(
-        "import", help="the paper's data (the FITE layout) as a subject folder",
-        description="Read one subject of the reference code's layout: ROOT/data_scans/NAME/"
-                    "{train,test}/*.npz, ROOT/data_templates/NAME/NAME_minimal_tpose.ply and "
-                    "ROOT/data_templates/gender_list.yaml. Validates every frame, fits the "
-                    "body's shape to the minimal T-pose (refused above 5 mm mean residual), "
-                    "links the frames (or copies them) and writes subject.toml, splits.toml "
-                    "and import.toml. Prints the report (frames, shape, residual, seconds "
-                    "per frame).")
-    imp.add_argument("root", type=Path, help="the layout's root folder")
-    imp.add_argument("--from", dest="layout", default="fite", choices=("fite",),
-                     help="the layout (fite: the FITE reference code's)")
-    imp.add_argument("--subject", required=True, help="subject NAME in the layout")
+        "import", help="the paper's data (the FITE layout, POP/CAPE packed frames) as a "
+                       "subject folder",
+        description="--from fite reads one subject of the reference code's layout: "
+                    "ROOT/data_scans/NAME/{train,test}/*.npz, ROOT/data_templates/NAME/"
+                    "NAME_minimal_tpose.ply and ROOT/data_templates/gender_list.yaml; it "
+                    "validates every frame, fits the body's shape to the minimal T-pose "
+                    "(refused above 5 mm mean residual) and links the frames (or copies "
+                    "them). --from pop reads ROOT = packed/OUTFIT/{train,test,val}/*.npz "
+                    "(scan_pc, scan_n, scan_name, body_verts, vtransf): the body is fitted "
+                    "to body_verts (one shape; poses too unless --params gives them) and each "
+                    "frame's surface is reconstructed by screened Poisson. Both write "
+                    "subject.toml, splits.toml and import.toml and print the report (frames, "
+                    "shape, residuals, seconds per frame).")
+    imp.add_argument("root", type=Path,
+                     help="the layout's root folder (--from pop: the packed outfit folder)")
+    imp.add_argument("--from", dest="layout", default="fite", choices=("fite", "pop"),
+                     help="fite: the FITE reference code's layout; pop: POP/ReSynth/CAPE "
+                          "packed frames")
+    imp.add_argument("--subject", help="subject NAME in the layout (--from fite: required; "
+                                       "--from pop: the new subject's name, default the "
+                                       "folder's)")
     imp.add_argument("--body", default="open",
-                     help="open, an SMPL .pkl/.npz, or a folder of them (picked by gender)")
+                     help="open, an SMPL .pkl/.npz, or (--from fite) a folder of them picked "
+                          "by gender")
+    imp.add_argument("--params", type=Path,
+                     help="--from pop: folder of per-frame SCAN_NAME.npz with pose [72] (or "
+                          "global_orient + body_pose); default: poses fitted to body_verts")
     imp.add_argument("--out", required=True, type=Path, help="the new subject folder")
     imp.add_argument("--split-like", default="official", choices=("official", "paper"),
                      help="official: the layout's train/test; paper: train on every second "
                           "official train frame, the rest held out (docs/design.md §6.10)")
-    imp.add_argument("--copy", action="store_true", help="copy the frames instead of linking")
+    imp.add_argument("--copy", action="store_true",
+                     help="--from fite: copy the frames instead of linking")
     imp.add_argument("--quiet", action="store_true", help="no progress bar")
     imp.add_argument("--json", action="store_true", help="print the report as one JSON line")
     imp.set_defaults(func=cmd_import)
 
 
 def cmd_import(args: argparse.Namespace) -> int:
-    from fite_core.data.paper_layouts import FiteImportConfig, import_fite_layout
+    from fite_core.data.paper_layouts import (
+        FiteImportConfig,
+        PopImportConfig,
+        import_fite_layout,
+        import_pop_packed,
+    )
 
-    cfg = FiteImportConfig(root=str(args.root), subject=args.subject, body=str(args.body),
-                           split=args.split_like, copy=args.copy)
-    report = import_fite_layout(cfg, args.out, progress=not args.quiet)
+    if args.layout == "fite":
+        if not args.subject:
+            raise FiteError("--from fite needs the subject's name", field="--subject",
+                            expected="a NAME of ROOT/data_scans")
+        if args.params:
+            raise FiteError("--params is for --from pop (the FITE layout has poses)",
+                            field="--params")
+        cfg = FiteImportConfig(root=str(args.root), subject=args.subject, body=str(args.body),
+                               split=args.split_like, copy=args.copy)
+        report = import_fite_layout(cfg, args.out, progress=not args.quiet)
+    else:
+        if args.copy:
+            raise FiteError("--copy is for --from fite (--from pop writes new frames)",
+                            field="--copy")
+        pcfg = PopImportConfig(root=str(args.root), body=str(args.body),
+                               params=str(args.params or ""), split=args.split_like,
+                               name=args.subject or "")
+        report = import_pop_packed(pcfg, args.out, progress=not args.quiet)
     if args.json:
         print_json(report)
     else:
         f = report["frames"]
-        print(f"imported {report['name']} ({report['gender']}) into {report['subject']}: "
-              f"{f['train']} train + {f['test']} test frames of {report['points']} points, "
-              f"body residual {report['body_residual_mm']:.2f} mm, "
-              f"{report['seconds_per_frame']:.3f} s per frame")
+        text = (f"imported {report['name']} into {report['subject']}: {f['train']} train + "
+                f"{f['test']} test frames of {report['points']} points, body residual "
+                f"{report['body_residual_mm']:.2f} mm")
+        if "surface_mm" in report:
+            text += f", surfaces {report['surface_mm']:.2f} mm from the points"
+        print(f"{text}, {report['seconds_per_frame']:.3f} s per frame")
     return 0
 
 

@@ -23,7 +23,7 @@ import re
 import shutil
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -31,15 +31,26 @@ from fite_core.body.files import load_body
 from fite_core.body.model import BodyModel
 from fite_core.data.splits import SPLITS_FILE
 from fite_core.data.subject import (
+    ScanFrame,
     SubjectInfo,
     frame_from_arrays,
     load_frame_arrays,
+    write_frame,
     write_subject_info,
 )
 from fite_core.errors import FiteError
-from fite_core.fileio import atomic_folder, save_config, write_toml
+from fite_core.fileio import (
+    atomic_folder,
+    load_npz,
+    require_array,
+    save_config,
+    save_npz_atomic,
+    write_toml,
+)
 from fite_core.geometry.ply import read_ply
+from fite_core.geometry.poisson import POISSON_DEPTH, poisson_surface
 from fite_core.progress import progress as progress_bar
+from fite_core.progress import progress_counter
 
 GENDER_FILE = "gender_list.yaml"
 MAX_BODY_RESIDUAL = 0.005
@@ -168,6 +179,39 @@ def _frames(folder: Path) -> list[Path]:
     return sorted(folder.glob("*.npz")) if folder.is_dir() else []
 
 
+def _check_out(out: Path) -> None:
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise FiteError("the output folder is not empty", path=out,
+                        expected="a new or empty folder")
+
+
+def _split_layout(train: list, test: list, rule: str, where: Path
+                  ) -> tuple[dict[str, list], dict[str, list[str]]]:
+    """The subject's ``{train, test}`` frames (paths, or anything with a ``.name``) and the
+    ``splits.toml`` lists of frame file names by kind, from the official splits by ``rule``
+    (``official`` or ``paper``: every second train frame trained on, the rest held out as
+    interpolation; the official test frames are extrapolation)."""
+    if rule not in SPLIT_CHOICES:
+        raise FiteError("unknown split rule", field="--split-like",
+                        expected=" or ".join(SPLIT_CHOICES), found=rule)
+    if rule == "paper":
+        layout = {"train": train[::2], "test": train[1::2] + test}
+        kinds = {"interpolation": [p.name for p in train[1::2]],
+                 "extrapolation": [p.name for p in test]}
+    else:
+        layout = {"train": list(train), "test": list(test)}
+        kinds = {"interpolation": [], "extrapolation": [p.name for p in test]}
+    # (file names, not stems: the layouts' names have dots, "NAME.motion.00020.npz")
+    for split, items in layout.items():
+        names = [p.name for p in items]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise FiteError("two frames of the same name would land in one split",
+                            path=where, field=split, expected="distinct frame file names",
+                            found=", ".join(twice[:3]))
+    return layout, kinds
+
+
 def import_fite_layout(config: FiteImportConfig, out: str | Path, progress: bool = True
                        ) -> dict[str, Any]:
     """Import one subject of the FITE layout into the subject folder ``out`` (written
@@ -177,13 +221,8 @@ def import_fite_layout(config: FiteImportConfig, out: str | Path, progress: bool
     body's residual (mm), seconds in all and per frame.
     """
     t0 = time.perf_counter()
-    if config.split not in SPLIT_CHOICES:
-        raise FiteError("unknown split rule", field="--split-like",
-                        expected=" or ".join(SPLIT_CHOICES), found=config.split)
     root, name, out = Path(config.root), config.subject, Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise FiteError("the output folder is not empty", path=out,
-                        expected="a new or empty folder")
+    _check_out(out)
     scans = root / "data_scans" / name
     official = {split: _frames(scans / split) for split in ("train", "test")}
     if not official["train"]:
@@ -220,23 +259,7 @@ def import_fite_layout(config: FiteImportConfig, out: str | Path, progress: bool
     for p in progress_bar(all_paths, "check frames", quiet=not progress):
         frame = frame_from_arrays(load_frame_arrays(p), p, num_points=num_points)
         num_points = len(frame.scan_pc)
-    if config.split == "paper":
-        layout = {"train": official["train"][::2],
-                  "test": official["train"][1::2] + official["test"]}
-        kinds = {"interpolation": [p.name for p in official["train"][1::2]],
-                 "extrapolation": [p.name for p in official["test"]]}
-    else:
-        layout = dict(official)
-        kinds = {"interpolation": [], "extrapolation": [p.name for p in official["test"]]}
-    # (file names, not stems: the layout's names have dots, "NAME.motion.00020.npz")
-
-    for split, paths in layout.items():
-        names = [p.name for p in paths]
-        twice = sorted({n for n in names if names.count(n) > 1})
-        if twice:
-            raise FiteError("two frames of the same name would land in one split",
-                            path=scans, field=split, expected="distinct frame file names",
-                            found=", ".join(twice[:3]))
+    layout, kinds = _split_layout(official["train"], official["test"], config.split, scans)
     with atomic_folder(out) as tmp:
         for split, paths in layout.items():
             (tmp / split).mkdir(parents=True, exist_ok=True)
@@ -261,3 +284,231 @@ def import_fite_layout(config: FiteImportConfig, out: str | Path, progress: bool
             "frames": {k: len(v) for k, v in layout.items()}, "points": num_points,
             "split": config.split, "linked": not config.copy,
             "seconds": round(seconds, 3), "seconds_per_frame": round(seconds / len(all_paths), 4)}
+
+
+# ---------------------------------------------------------------------- POP packed frames
+
+POP_SPLITS: tuple[str, ...] = ("train", "test", "val")
+"""The packed layout's split folders (``val`` is kept in the subject's ``val/``, which
+training and evaluation do not read)."""
+
+
+@dataclasses.dataclass
+class PopImportConfig:
+    """One ``fite data import --from pop`` (saved as ``import.toml`` in the subject).
+
+    ``root``: ``ROOT/packed/OUTFIT`` with ``{train,test,val}/*.npz`` packed frames.
+    ``body``: ``open`` or an SMPL ``.pkl``/``.npz`` (the body whose mesh ``body_verts`` is).
+    ``params``: optional folder of per-frame body parameters, ``<scan_name>.npz`` (or the
+    packed file's stem) anywhere below it, with ``pose [72]`` or ``global_orient [3]`` +
+    ``body_pose [69]``; without it the poses are fitted to ``body_verts``. ``name``: the
+    subject's name (default: the outfit folder's). ``depth``: the Poisson octree depth.
+    """
+
+    root: str
+    body: str = "open"
+    params: str = ""
+    split: str = "official"
+    name: str = ""
+    depth: int = POISSON_DEPTH
+
+
+class _PackedFrame(NamedTuple):
+    """A packed frame as the subject names it (``name``: ``SCAN_NAME.npz``) and its index."""
+
+    name: str
+    index: int
+
+
+def read_packed_frame(path: Path, num_vertices: int, num_points: int | None = None
+                      ) -> dict[str, Any]:
+    """One packed frame, checked: ``scan_pc``/``scan_n [N, 3]``, ``scan_name``,
+    ``body_verts [V, 3]`` and ``vtransf [V, 3, 3]`` (V: the body model's vertices)."""
+    data = load_frame_arrays(path)
+    pc = require_array(data, "scan_pc", path, (num_points, 3))
+    n = require_array(data, "scan_n", path, (len(pc), 3))
+    if num_points is not None and len(pc) != num_points:
+        raise FiteError("point count differs from the other frames", path=path,
+                        field="scan_pc", expected=f"{num_points} points", found=str(len(pc)))
+    if "scan_name" not in data:
+        raise FiteError("missing key", path=path, field="scan_name", expected="present",
+                        found=f"keys {sorted(data)}")
+    verts = require_array(data, "body_verts", path, (None, 3))
+    if len(verts) != num_vertices:
+        smplx = " (an SMPL-X body, which this project does not model)" \
+            if len(verts) == 10475 else ""
+        raise FiteError("the body vertices are not of the body model", path=path,
+                        field="body_verts", expected=f"[{num_vertices}, 3]",
+                        found=f"{list(verts.shape)}{smplx}")
+    require_array(data, "vtransf", path, (num_vertices, 3, 3))
+    norms = np.linalg.norm(n.astype(np.float64), axis=1)
+    if (norms < 1e-6).any():
+        raise FiteError("zero normals", path=path, field="scan_n",
+                        expected="non-zero normals", found=f"{int((norms < 1e-6).sum())} rows")
+    return {"scan_pc": pc.astype(np.float32), "scan_n": (n / norms[:, None]).astype(np.float32),
+            "body_verts": verts.astype(np.float32),
+            "scan_name": str(np.asarray(data["scan_name"]).reshape(-1)[0])}
+
+
+def _read_params(folder: Path, keys: list[str], split: str) -> tuple[np.ndarray, Path]:
+    """``pose [72]`` of the first of ``keys`` with a ``KEY.npz`` below ``folder``, not below
+    a folder named for another split than ``split``."""
+    for key in keys:
+        hits = []
+        for h in sorted(folder.rglob(f"{key}.npz")):
+            splits = set(h.relative_to(folder).parts[:-1]) & set(POP_SPLITS)
+            if not splits or split in splits:  # not below another split's folder
+                hits.append(h)
+        if len(hits) > 1:
+            raise FiteError("several parameter files for one frame", path=folder,
+                            field="--params", expected=f"one {key}.npz (or one below a "
+                                                       f"{split}/ folder)",
+                            found=", ".join(str(h) for h in hits[:3]))
+        if hits:
+            path = hits[0]
+            data = load_npz(path)
+            if "pose" in data:
+                return require_array(data, "pose", path, (72,)).astype(np.float64), path
+            if "body_pose" in data and np.asarray(data["body_pose"]).size == 63:
+                raise FiteError("SMPL-X parameters: this project models SMPL's 24 joints",
+                                path=path, field="body_pose", expected="[69] (SMPL)",
+                                found="[63] (SMPL-X)")
+            root = require_array(data, "global_orient", path, (3,))
+            body = require_array(data, "body_pose", path, (69,))
+            return np.concatenate([root, body]).astype(np.float64), path
+    raise FiteError("no parameters for the frame", path=folder, field="--params",
+                    expected=" or ".join(dict.fromkeys(f"{k}.npz" for k in keys)),
+                    found="none")
+
+
+def import_pop_packed(config: PopImportConfig, out: str | Path, progress: bool = True
+                      ) -> dict[str, Any]:
+    """Import POP/ReSynth/CAPE packed frames into the subject folder ``out`` (written whole
+    or not at all).
+
+    Every frame is checked first. Then the body is fitted to the frames' ``body_verts``
+    (one shape; the poses too unless ``params`` gives them), refused above
+    :data:`MAX_BODY_RESIDUAL`. Each frame's scan surface is the screened Poisson surface of
+    its oriented points, so the winding-number occupancy has a closed mesh.
+
+    Returns the report: frames per split, points, body, shape, pose source, body residual
+    (mm), the points' mean distance to their surface (mm), and seconds per frame (in all,
+    fitting, reconstruction).
+    """
+    import igl
+
+    from fite_core.body.vertex_fit import fit_body_to_vertices
+
+    t0 = time.perf_counter()
+    root, out = Path(config.root), Path(out)
+    _check_out(out)
+    name = config.name or root.name
+    official = {split: _frames(root / split) for split in POP_SPLITS}
+    if not official["train"]:
+        raise FiteError("no training frames", path=root / "train",
+                        expected="train/*.npz packed frames", found="none")
+    body_path = None if config.body == "open" else Path(config.body).expanduser().resolve()
+    body = load_body(body_path if body_path is not None else "open")
+    paths = [p for split in POP_SPLITS for p in official[split]]
+    frames, num_points = [], None
+    for p in progress_bar(paths, "check frames", quiet=not progress):
+        frames.append(read_packed_frame(p, body.num_vertices, num_points))
+        num_points = len(frames[-1]["scan_pc"])
+    # frame files are named after scan_name (as POP names its outputs), else the file
+    names = [f["scan_name"] if f["scan_name"] and "/" not in f["scan_name"] else p.stem
+             for f, p in zip(frames, paths, strict=True)]
+    by_split = {split: [_PackedFrame(f"{n}.npz", i) for i, (n, p) in
+                        enumerate(zip(names, paths, strict=True)) if p.parent.name == split]
+                for split in POP_SPLITS}
+    layout, kinds = _split_layout(by_split["train"], by_split["test"], config.split, root)
+    layout["val"] = by_split["val"]
+
+    known = None
+    if config.params:
+        folder = Path(config.params).expanduser()
+        known = np.stack([_read_params(folder, [n, p.stem], p.parent.name)[0]
+                          for n, p in zip(names, paths, strict=True)])
+    t_fit = time.perf_counter()
+    with progress_counter("fit body", len(frames), quiet=not progress) as show:
+        fit = fit_body_to_vertices(body, np.stack([f["body_verts"] for f in frames]),
+                                   pose=known, tick=show)
+    t_fit = time.perf_counter() - t_fit
+    res_mean, res_max = float(fit.residual.mean()), float(fit.residual.max())
+    if res_mean > MAX_BODY_RESIDUAL:
+        worst = int(fit.residual.argmax())
+        raise FiteError("the body vertices do not match the body model", path=paths[worst],
+                        field="body_verts",
+                        expected=f"mean residual <= {MAX_BODY_RESIDUAL * 1e3:g} mm after "
+                                 f"fitting {body_path or 'the open body'}",
+                        found=f"{res_mean * 1e3:.2f} mm (largest {res_max * 1e3:.2f} mm)")
+
+    t_rec, surface_mm = 0.0, []
+    with atomic_folder(out) as tmp:
+        for split, items in layout.items():
+            (tmp / split).mkdir(parents=True, exist_ok=True)
+            for item in progress_bar(items, f"surfaces {split}", quiet=not progress):
+                i = item.index
+                f = frames[i]
+                t = time.perf_counter()
+                verts, faces = poisson_surface(f["scan_pc"], f["scan_n"], config.depth)
+                t_rec += time.perf_counter() - t
+                d2, _, _ = igl.point_mesh_squared_distance(
+                    f["scan_pc"].astype(np.float64), verts, faces)
+                surface_mm.append(float(np.sqrt(d2).mean()) * 1e3)
+                write_frame(tmp / split / item.name, ScanFrame(
+                    Path(item.name).stem, fit.pose[i], fit.transl[i], verts, faces, f["scan_pc"],
+                    f["scan_n"]))
+        shape = fit.body.shape_dict() if fit.body.shape_space is not None else {}
+        source = "params" if known is not None else "fitted to body_verts"
+        write_subject_info(tmp, SubjectInfo(
+            name=name, body="open" if body_path is None else str(body_path), shape=shape,
+            outfit=name, notes=f"imported from POP packed frames {root.resolve()} (poses "
+                               f"{source}; body residual {res_mean * 1e3:.2f} mm)"))
+        write_toml(tmp / SPLITS_FILE, {"split_rule": config.split, **kinds,
+                                       "val": [p.name for p in layout["val"]]})
+        save_config(dataclasses.replace(config, root=str(root.resolve())), tmp / IMPORT_FILE)
+    seconds = time.perf_counter() - t0
+    n = len(frames)
+    return {"subject": str(out), "name": name,
+            "body": "open" if body_path is None else str(body_path), "shape": shape,
+            "poses": source, "body_residual_mm": round(res_mean * 1e3, 4),
+            "body_residual_max_mm": round(res_max * 1e3, 4),
+            "surface_mm": round(float(np.mean(surface_mm)), 3),
+            "surface_max_mm": round(float(np.max(surface_mm)), 3),
+            "frames": {k: len(v) for k, v in layout.items()}, "points": num_points,
+            "split": config.split, "poisson_depth": config.depth,
+            "seconds": round(seconds, 3), "seconds_per_frame": round(seconds / n, 4),
+            "fit_seconds_per_frame": round(t_fit / n, 4),
+            "reconstruction_seconds_per_frame": round(t_rec / n, 4)}
+
+
+def write_pop_packed(subject: str | Path, out: str | Path, params: str | Path | None = None
+                     ) -> Path:
+    """A subject folder written as POP packed frames (``out/{train,test}/NAME.npz`` with
+    ``scan_pc``, ``scan_n``, ``scan_name``, ``body_verts``, ``vtransf``), and with ``params``
+    its poses and translations as ``params/{train,test}/NAME.npz`` (``pose``, ``transl``):
+    the files the import is tested on, the licensed data being out of reach."""
+    import torch
+
+    from fite_core.body.lbs import pose_body
+    from fite_core.data.subject import open_subject
+
+    sub = open_subject(subject)
+    body = sub.load_body()
+    out = Path(out)
+    for split in ("train", "test"):
+        (out / split).mkdir(parents=True, exist_ok=True)
+        for path in sub.frame_paths(split):
+            frame = sub.load_frame(path)
+            posed = pose_body(body, frame.pose[None], frame.transl[None])
+            with torch.no_grad():
+                verts = posed.vertices[0].numpy().astype(np.float32)
+                rot = posed.transforms[0, :, :3, :3].numpy().astype(np.float32)
+            save_npz_atomic(out / split / f"{frame.name}.npz", scan_pc=frame.scan_pc,
+                            scan_n=frame.scan_n, scan_name=np.array(frame.name),
+                            body_verts=verts, vtransf=rot)
+            if params is not None:
+                (Path(params) / split).mkdir(parents=True, exist_ok=True)
+                save_npz_atomic(Path(params) / split / f"{frame.name}.npz", pose=frame.pose,
+                                transl=frame.transl)
+    return out

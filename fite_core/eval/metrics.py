@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 
 from fite_core.errors import FiteError
 from fite_core.geometry.mesh import face_normals, sample_mesh_surface
+from fite_core.geometry.poisson import POISSON_DEPTH, poisson_surface
 
 
 def _points(a: Any, field: str) -> np.ndarray:
@@ -144,29 +145,7 @@ def mesh_point_metrics(vertices: np.ndarray, faces: np.ndarray, gt_points: np.nd
 
 PAPER_SAMPLES = 200_000
 """Surface samples per Poisson mesh in the paper's protocol."""
-PAPER_POISSON_DEPTH = 8
-"""Octree depth of the screened Poisson reconstruction (pymeshlab's default)."""
-
-
-def poisson_surface(points: np.ndarray, normals: np.ndarray, depth: int = PAPER_POISSON_DEPTH
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Screened Poisson surface (Kazhdan and Hoppe 2013, through pymeshlab) of oriented points
-    ``[N, 3]`` -> ``(vertices [V, 3], faces [F, 3])``."""
-    try:
-        import pymeshlab
-    except ImportError as exc:
-        raise FiteError("the paper's error protocol needs pymeshlab (pip install pymeshlab; "
-                        "`make venv` installs it)", field="protocol", found=str(exc)) from exc
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(points, np.float64),
-                               v_normals_matrix=_unit(np.asarray(normals, np.float64))))
-    ms.generate_surface_reconstruction_screened_poisson(depth=int(depth), preclean=True)
-    mesh = ms.current_mesh()
-    faces = np.asarray(mesh.face_matrix(), np.int64)
-    if len(faces) == 0:
-        raise FiteError("screened Poisson gave an empty surface", field="points",
-                        found=f"{len(points)} points")
-    return np.asarray(mesh.vertex_matrix(), np.float64), faces
+PAPER_POISSON_DEPTH = POISSON_DEPTH
 
 
 def poisson_samples(points: np.ndarray, normals: np.ndarray, samples: int = PAPER_SAMPLES,

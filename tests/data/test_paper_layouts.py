@@ -10,14 +10,17 @@ import pytest
 from fite_core.cli.data import check_subject
 from fite_core.data.paper_layouts import (
     FiteImportConfig,
+    PopImportConfig,
     import_fite_layout,
+    import_pop_packed,
     pick_body_file,
     read_gender_list,
+    write_pop_packed,
 )
 from fite_core.data.subject import load_frame_arrays, open_subject
 from fite_core.errors import FiteError
 from fite_core.geometry.ply import write_ply
-from tests.helpers import cli_json, write_posed_subject
+from tests.helpers import cli_error, cli_json, write_posed_subject
 
 NAME = "rp_synth_posed_001"
 SHAPE = {"height": 0.7, "weight": 0.35, "muscle": 0.6}
@@ -171,3 +174,162 @@ def test_gender_list_and_body_file_by_gender(tmp_path):
     (models / "SMPL_MALE.pkl").unlink()
     with pytest.raises(FiteError, match="no single male body file"):
         pick_body_file(models, "male")
+
+
+# ------------------------------------------------------------------ POP packed frames
+
+
+@pytest.fixture(scope="module")
+def packed(tmp_path_factory, open_body):
+    """The synthetic subject (4 train + 2 test frames of 4000 points on the body) as packed frames,
+    with its poses as a parameter folder."""
+    root = tmp_path_factory.mktemp("pop_layout")
+    body = open_body.shaped(SHAPE)
+    subject = write_posed_subject(root / "synthetic", body, 4, 2, points=4000,
+                                  pose_scale=0.3, shape=SHAPE)
+    assert open_subject(subject).load_body().shape_dict()["height"] == SHAPE["height"]
+    write_pop_packed(subject, root / "packed" / "outfit_a", params=root / "params")
+    return root, subject, body
+
+
+def _surface_gap_mm(original, imported) -> float:
+    """Mean distance (mm) from samples of the imported surface to the original scan."""
+    import igl
+
+    from fite_core.geometry.mesh import sample_mesh_surface
+
+    pts, _, _ = sample_mesh_surface(imported.scan_v, imported.scan_f, 20000, seed=0)
+    d2, _, _ = igl.point_mesh_squared_distance(pts.astype(np.float64),
+                                               original.scan_v.astype(np.float64),
+                                               original.scan_f)
+    return float(np.sqrt(d2).mean()) * 1e3
+
+
+def test_pop_packed_round_trip(packed, tmp_path, capsys):
+    from fite_core.body.lbs import pose_body
+
+    root, original, body = packed
+    orig = open_subject(original)
+    by_params = tmp_path / "by_params"
+    rep = cli_json(capsys, ["data", "import", str(root / "packed" / "outfit_a"), "--from",
+                            "pop", "--params", str(root / "params"), "--out", str(by_params),
+                            "--quiet", "--json"])
+    assert rep["frames"] == {"train": 4, "test": 2, "val": 0} and rep["points"] == 4000
+    assert rep["poses"] == "params" and rep["body_residual_mm"] < 0.1
+    assert rep["surface_mm"] < 2.0 and rep["reconstruction_seconds_per_frame"] > 0
+    fitted = import_pop_packed(PopImportConfig(str(root / "packed" / "outfit_a")),
+                               tmp_path / "fitted", progress=False)
+    assert fitted["poses"] == "fitted to body_verts" and fitted["body_residual_mm"] < 0.1
+    for out, pose_tol in ((by_params, 1e-6), (tmp_path / "fitted", None)):
+        sub = open_subject(out)
+        got_body = sub.load_body()
+        for key, value in SHAPE.items():
+            assert abs(got_body.shape_dict()[key] - value) < 0.01
+        for split in ("train", "test"):
+            for a, b in zip(orig.frame_paths(split), sub.frame_paths(split), strict=True):
+                x, y = orig.load_frame(a), sub.load_frame(b)
+                assert x.name == y.name
+                np.testing.assert_array_equal(x.scan_pc, y.scan_pc)
+                np.testing.assert_allclose(x.scan_n, y.scan_n, atol=1e-6)
+                assert _surface_gap_mm(x, y) < 2.0
+                np.testing.assert_allclose(y.transl, x.transl, atol=1e-4)
+                if pose_tol is not None:
+                    np.testing.assert_allclose(y.pose, x.pose, atol=pose_tol)
+                else:  # fitted: the posed joints agree (within 2 cm asked; far closer)
+                    j0 = pose_body(body, x.pose[None], x.transl[None]).joints.numpy()
+                    j1 = pose_body(got_body, y.pose[None], y.transl[None]).joints.numpy()
+                    assert np.linalg.norm(j0 - j1, axis=-1).max() < 0.005
+        assert check_subject(out, points=200, max_frames=2, quiet=True)["ok"]
+        assert (out / "import.toml").exists()
+
+
+def _packed_copy(packed, tmp_path) -> Path:
+    dst = tmp_path / "outfit_a"
+    shutil.copytree(packed[0] / "packed" / "outfit_a", dst)
+    return dst
+
+
+def _pop_refused(root: Path, tmp_path: Path, **cfg) -> str:
+    out = tmp_path / "out"
+    with pytest.raises(FiteError) as exc:
+        import_pop_packed(PopImportConfig(str(root), **cfg), out, progress=False)
+    assert not out.exists()
+    return str(exc.value)
+
+
+def _rewrite(path: Path, drop: str = "", **arrays) -> None:
+    data = dict(np.load(path))
+    data.update(arrays)
+    np.savez(path, **{k: v for k, v in data.items() if k != drop})
+
+
+def test_bad_packed_frames_are_refused_naming_file_and_field(packed, tmp_path):
+    root = _packed_copy(packed, tmp_path / "a")
+    frame = sorted((root / "train").glob("*.npz"))[1]
+    _rewrite(frame, drop="vtransf")
+    msg = _pop_refused(root, tmp_path / "a")
+    assert frame.name in msg and "vtransf" in msg and "missing" in msg
+
+    root = _packed_copy(packed, tmp_path / "b")
+    frame = sorted((root / "test").glob("*.npz"))[0]
+    data = np.load(frame)
+    _rewrite(frame, scan_pc=data["scan_pc"][:1000], scan_n=data["scan_n"][:1000])
+    msg = _pop_refused(root, tmp_path / "b")
+    assert frame.name in msg and "scan_pc" in msg and "4000" in msg
+
+    root = _packed_copy(packed, tmp_path / "c")
+    frame = sorted((root / "train").glob("*.npz"))[0]
+    _rewrite(frame, body_verts=np.zeros((10475, 3), np.float32))
+    msg = _pop_refused(root, tmp_path / "c")
+    assert frame.name in msg and "body_verts" in msg and "SMPL-X" in msg
+
+    root = _packed_copy(packed, tmp_path / "d")
+    _rewrite(sorted((root / "train").glob("*.npz"))[2], drop="scan_name")
+    assert "scan_name" in _pop_refused(root, tmp_path / "d")
+
+    root = _packed_copy(packed, tmp_path / "e")
+    params = tmp_path / "e" / "params"
+    shutil.copytree(packed[0] / "params", params)
+    missing = sorted(params.glob("train/*.npz"))[0]
+    missing.unlink()
+    msg = _pop_refused(root, tmp_path / "e", params=str(params))
+    assert "--params" in msg and missing.name in msg
+    other = sorted(params.glob("*/*.npz"))[0]
+    other.unlink()
+    np.savez(missing, global_orient=np.zeros(3), body_pose=np.zeros(63))
+    np.savez(other, global_orient=np.zeros(3), body_pose=np.zeros(63))
+    msg = _pop_refused(root, tmp_path / "e", params=str(params))
+    assert "SMPL-X" in msg and "body_pose" in msg
+
+    # body vertices of a very different person: the fit cannot match them
+    root = _packed_copy(packed, tmp_path / "f")
+    for path in sorted(root.rglob("*.npz")):
+        v = np.load(path)["body_verts"]
+        _rewrite(path, body_verts=(v * np.array([1.0, 1.3, 1.0])).astype(np.float32))
+    msg = _pop_refused(root, tmp_path / "f", params=str(packed[0] / "params"))
+    assert "body_verts" in msg and "mm" in msg
+
+
+def test_pop_paper_split_and_val_frames_kept(packed, tmp_path, capsys):
+    from fite_core.data.splits import frame_kinds
+    from fite_core.fileio import read_toml
+
+    root = _packed_copy(packed, tmp_path)
+    (root / "val").mkdir()
+    moved = sorted((root / "test").glob("*.npz"))[1]
+    moved.rename(root / "val" / moved.name)
+    params = tmp_path / "params"
+    shutil.copytree(packed[0] / "params", params)
+    (params / "val").mkdir()
+    (params / "test" / moved.name).rename(params / "val" / moved.name)
+    out = tmp_path / "paper"
+    rep = import_pop_packed(PopImportConfig(str(root), params=str(params), split="paper",
+                                            name="a"), out, progress=False)
+    assert rep["frames"] == {"train": 2, "test": 3, "val": 1} and rep["name"] == "a"
+    kinds, _ = frame_kinds(open_subject(out), "test")
+    assert sorted(kinds.values()) == ["extrapolation", "interpolation", "interpolation"]
+    assert read_toml(out / "splits.toml")["val"] == [moved.name]
+    assert (out / "val" / moved.name).exists()
+    msg = cli_error(capsys, ["data", "import", str(root), "--from", "pop", "--copy",
+                             "--out", str(tmp_path / "x")])
+    assert "--copy" in msg
