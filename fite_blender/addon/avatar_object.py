@@ -6,6 +6,10 @@ at the current frame, rewritten by a ``frame_change_post`` handler:
 * ``POINTS``: one vertex per point, a ``fite_normal`` point attribute (FLOAT_VECTOR) and a
   Geometry Nodes "Mesh to Points" modifier, so the points render (Cycles and EEVEE) as
   small spheres coloured by their normals;
+* ``SPLATS``: one disc (a hexagon, :mod:`fite_core.geometry.splats`) per point, normal to
+  the predicted normal and sized from the point spacing: a closed surface in Cycles and
+  EEVEE that bakes, exports and plays as plain mesh geometry (the orientation is in the
+  vertices, so a position cache carries it);
 * ``MESH``: the template-topology mesh (``avatar.pose_mesh`` / ``avatar.mesh_faces``).
 
 Coordinates stay in body space (Y-up): the object is parented to the armature with an
@@ -41,15 +45,22 @@ MODE_PROP = "fite_mode"
 ARMATURE_PROP = "fite_armature"
 POINTS_PROP = "fite_points"
 PRECISION_PROP = "fite_precision"
+SPLAT_RADIUS_PROP = "fite_splat_radius"
 NORMAL_ATTR = "fite_normal"
+COLOR_ATTR = "fite_color"
 NODE_GROUP = "FITE Mesh to Points"
+COLOR_NODE_GROUP = "FITE Mesh to Points (colour)"
 MATERIAL = "FITE Points"
+COLOR_MATERIAL = "FITE Colour"
 SURFACE_MATERIAL = "FITE Surface"
 POINTS_MODIFIER = "FITE Points"
 DEFAULT_RADIUS = 0.004
 SPLAT_COVERAGE = 0.6
-"""Splat radius over the median spacing of the points: neighbouring spheres overlap, so a
+"""Sphere radius over the median spacing of the points: neighbouring spheres overlap, so a
 dense avatar reads as a closed surface instead of a sprinkle of dots."""
+DISC_COVERAGE = 0.9
+"""Disc radius over the median spacing: flat discs need more overlap than spheres to leave
+no gap where the surface curves."""
 
 
 # ------------------------------------------------------------------ loading
@@ -103,12 +114,14 @@ def armature_of(obj: Any) -> Any | None:
 # ------------------------------------------------------------------ geometry
 
 
-def points_node_group(radius: float = DEFAULT_RADIUS) -> Any:
-    """The Geometry Nodes group "FITE Mesh to Points" (Geometry, Radius -> Geometry)."""
-    ng = bpy.data.node_groups.get(NODE_GROUP)
+def points_node_group(radius: float = DEFAULT_RADIUS, coloured: bool = False) -> Any:
+    """The Geometry Nodes group "FITE Mesh to Points" (Geometry, Radius -> Geometry), whose
+    points take :func:`points_material` (or, ``coloured``, :func:`colour_material`)."""
+    name = COLOR_NODE_GROUP if coloured else NODE_GROUP
+    ng = bpy.data.node_groups.get(name)
     if ng is not None:
         return ng
-    ng = bpy.data.node_groups.new(NODE_GROUP, "GeometryNodeTree")
+    ng = bpy.data.node_groups.new(name, "GeometryNodeTree")
     ng.interface.new_socket(name="Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
     sock = ng.interface.new_socket(name="Radius", in_out="INPUT", socket_type="NodeSocketFloat")
     sock.default_value = radius
@@ -120,7 +133,8 @@ def points_node_group(radius: float = DEFAULT_RADIUS) -> Any:
     m2p = nodes.new("GeometryNodeMeshToPoints")
     m2p.mode = "VERTICES"
     setmat = nodes.new("GeometryNodeSetMaterial")
-    setmat.inputs["Material"].default_value = points_material()
+    setmat.inputs["Material"].default_value = colour_material() if coloured else \
+        points_material()
     gin.location, m2p.location, setmat.location, gout.location = (-400, 0), (-150, 0), \
         (100, 0), (350, 0)
     links.new(gin.outputs[0], m2p.inputs["Mesh"])
@@ -158,9 +172,110 @@ def points_material() -> Any:
     return mat
 
 
-def write_geometry(obj: Any, points: np.ndarray, normals: np.ndarray | None) -> None:
-    """Write ``points [N,3]`` (and ``normals [N,3]``) into the object's mesh in place."""
+def splat_mesh_vertices(obj: Any, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """The disc vertices ``[N * sides, 3]`` of a ``SPLATS`` object for ``points [N, 3]``."""
+    from fite_core.geometry.splats import splat_vertices
+
+    return splat_vertices(points, normals, float(obj.get(SPLAT_RADIUS_PROP, DEFAULT_RADIUS)))
+
+
+def colour_material() -> Any:
+    """A material whose base colour is the ``fite_color`` attribute (colours from a scan)."""
+    mat = bpy.data.materials.get(COLOR_MATERIAL)
+    if mat is not None:
+        return mat
+    mat, bsdf = _new_principled_material(COLOR_MATERIAL)
+    attr = mat.node_tree.nodes.new("ShaderNodeAttribute")
+    attr.attribute_name = COLOR_ATTR
+    attr.location = (-400, 200)
+    mat.node_tree.links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
+    bsdf.inputs["Roughness"].default_value = 0.7
+    return mat
+
+
+def avatar_points(obj: Any) -> np.ndarray:
+    """The object-space points ``[N, 3]`` an avatar object shows now: its vertices, or its
+    discs' centres for ``SPLATS``."""
     mesh = obj.data
+    co = np.empty(len(mesh.vertices) * 3, np.float32)
+    mesh.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3)
+    if obj.get(MODE_PROP) == "SPLATS":
+        from fite_core.geometry.splats import splat_centres
+
+        co = splat_centres(co)[0]
+    return co
+
+
+def _corner_vertices(mesh: Any) -> np.ndarray:
+    loops = np.empty(len(mesh.loops), np.int32)
+    mesh.loops.foreach_get("vertex_index", loops)
+    return loops
+
+
+def set_avatar_colours(obj: Any, colours: np.ndarray) -> None:
+    """Give an avatar object per-point RGBA ``colours [N, 4]`` (linear, 0..1) as its
+    ``fite_color`` attribute, shown by :func:`colour_material`; the colours stay with the
+    points in every frame and in bakes.
+
+    Points keep them as a float point attribute (PLY frames carry it). Splats and meshes
+    keep them as 8-bit face-corner colours, the one kind Blender's Alembic exporter writes.
+    """
+    from fite_core.geometry.splats import SPLAT_SIDES
+
+    mesh = obj.data
+    colours = np.asarray(colours, np.float32).reshape(-1, 4)
+    if obj.get(MODE_PROP) == "SPLATS":
+        colours = np.repeat(colours, SPLAT_SIDES, axis=0)
+    if len(colours) != len(mesh.vertices):
+        raise ValueError(f"{obj.name}: {len(colours)} colours for {len(mesh.vertices)} "
+                         "vertices")
+    old = mesh.color_attributes.get(COLOR_ATTR)
+    if old is not None:
+        mesh.color_attributes.remove(old)
+    if len(mesh.polygons):
+        attr = mesh.color_attributes.new(COLOR_ATTR, "BYTE_COLOR", "CORNER")
+        colours = colours[_corner_vertices(mesh)]
+    else:
+        attr = mesh.color_attributes.new(COLOR_ATTR, "FLOAT_COLOR", "POINT")
+    attr.data.foreach_set("color", np.ascontiguousarray(colours).reshape(-1))
+    mesh.color_attributes.active_color = attr
+    mesh.color_attributes.render_color_index = mesh.color_attributes.find(COLOR_ATTR)
+    mod = obj.modifiers.get(POINTS_MODIFIER)
+    if mod is not None:  # points: the coloured twin of the group, same radius socket
+        radius = points_radius(obj)
+        mod.node_group = points_node_group(coloured=True)
+        mod[mod.node_group.interface.items_tree["Radius"].identifier] = radius
+    else:
+        mesh.materials.clear()
+        mesh.materials.append(colour_material())
+    mesh.update()
+
+
+def avatar_colours(obj: Any) -> np.ndarray | None:
+    """The per-point RGBA ``[N, 4]`` of an avatar object (or its baked copy), None without."""
+    from fite_core.geometry.splats import SPLAT_SIDES
+
+    mesh = obj.data
+    attr = mesh.color_attributes.get(COLOR_ATTR)
+    if attr is None:
+        return None
+    values = np.empty(len(attr.data) * 4, np.float32)
+    attr.data.foreach_get("color", values)
+    values = values.reshape(-1, 4)
+    if attr.domain == "CORNER":
+        out = np.zeros((len(mesh.vertices), 4), np.float32)
+        out[_corner_vertices(mesh)] = values
+        values = out
+    return values[::SPLAT_SIDES] if obj.get(MODE_PROP) == "SPLATS" else values
+
+
+def write_geometry(obj: Any, points: np.ndarray, normals: np.ndarray | None) -> None:
+    """Write ``points [N,3]`` (and ``normals [N,3]``) into the object's mesh in place (as
+    discs for a ``SPLATS`` object)."""
+    mesh = obj.data
+    if obj.get(MODE_PROP) == "SPLATS" and normals is not None:
+        points, normals = splat_mesh_vertices(obj, points, normals), None
     n = len(mesh.vertices)
     if points.shape != (n, 3):
         raise ValueError(f"{obj.name}: avatar gave {points.shape[0]} points, mesh has {n}")
@@ -205,10 +320,12 @@ def new_faces_mesh(name: str, vertices: np.ndarray, faces: np.ndarray) -> Any:
     return mesh
 
 
-def add_points_modifier(obj: Any, radius: float = DEFAULT_RADIUS) -> Any:
-    """The Geometry Nodes modifier that shows ``obj``'s vertices as spheres of ``radius``."""
+def add_points_modifier(obj: Any, radius: float = DEFAULT_RADIUS, coloured: bool = False
+                        ) -> Any:
+    """The Geometry Nodes modifier that shows ``obj``'s vertices as spheres of ``radius``
+    (coloured by ``fite_color`` when ``coloured``)."""
     mod = obj.modifiers.new(POINTS_MODIFIER, "NODES")
-    group = points_node_group()
+    group = points_node_group(coloured=coloured)
     mod.node_group = group
     mod[group.interface.items_tree["Radius"].identifier] = float(radius)
     return mod
@@ -277,7 +394,9 @@ def create_avatar_object(
     """Create the live avatar object for ``avatar`` driven by ``armature``.
 
     ``mode`` is ``"POINTS"`` (spheres of ``radius``; default :func:`splat_radius` of the
-    points) or ``"MESH"`` (the template-topology mesh with :func:`surface_material`);
+    points), ``"SPLATS"`` (discs of ``radius``, default :data:`DISC_COVERAGE` x the point
+    spacing, with :func:`surface_material`) or ``"MESH"`` (the template-topology mesh with
+    :func:`surface_material`);
     ``points`` limits the point count (None = all). The object is linked to the active
     collection, parented to the armature with an identity local transform, and shows the
     armature's current pose; the armature's body mesh leaves the renders
@@ -290,8 +409,16 @@ def create_avatar_object(
     live = LiveAvatar(avatar, str(run_dir), mode, points)
     pose, transl = current_pose(armature)
     pts, nrm = live.evaluate(pose, transl)
+    disc_radius = 0.0
     if mode == "MESH":
         mesh = new_faces_mesh(name, pts, np.asarray(avatar.mesh_faces))
+    elif mode == "SPLATS":
+        from fite_core.geometry.splats import splat_faces, splat_vertices
+
+        disc_radius = float(radius) if radius is not None else \
+            splat_radius(pts) * DISC_COVERAGE / SPLAT_COVERAGE
+        mesh = new_faces_mesh(name, splat_vertices(pts, nrm, disc_radius),
+                              splat_faces(len(pts)))
     else:
         mesh = new_points_mesh(name, pts, nrm)
     obj = bpy.data.objects.new(name, mesh)
@@ -306,6 +433,8 @@ def create_avatar_object(
     obj[ARMATURE_PROP] = armature.name
     obj[POINTS_PROP] = int(points or 0)
     obj[PRECISION_PROP] = str(precision)
+    if mode == "SPLATS":
+        obj[SPLAT_RADIUS_PROP] = disc_radius
     if mode == "POINTS":
         add_points_modifier(obj, splat_radius(pts) if radius is None else radius)
     else:

@@ -27,12 +27,14 @@ import bpy
 import numpy as np
 
 from .avatar_object import (
+    COLOR_ATTR,
     MODE_PROP,
     NORMAL_ATTR,
     POINTS_MODIFIER,
     RUN_PROP,
     UID_PROP,
     add_points_modifier,
+    avatar_colours,
     is_avatar_object,
     live_avatar,
     points_radius,
@@ -127,6 +129,7 @@ class BakeJob:
         self.abc_path = self.directory / f"{stem}.abc"
         self.usd_path = self.directory / f"{stem}.usdc"
         self._writer: Any = None
+        self._colours = avatar_colours(obj)  # per point, the same in every frame
         self._first: tuple[np.ndarray, np.ndarray | None] | None = None
         # a bake visits each frame once: keep the live cache from filling with them
         self._live = live_avatar(obj)
@@ -158,7 +161,13 @@ class BakeJob:
         if self.settings.ply:
             from fite_core.geometry.ply import write_ply
 
-            write_ply(self.ply_dir / f"{frame:06d}.ply", pts, normals=nrm)
+            ply_pts, ply_nrm = pts, nrm
+            if str(self.obj.get(MODE_PROP)) == "SPLATS":  # the points, not their discs
+                from fite_core.geometry.splats import splat_centres
+
+                ply_pts, ply_nrm = splat_centres(pts)
+            write_ply(self.ply_dir / f"{frame:06d}.ply", ply_pts, normals=ply_nrm,
+                      colors=self._colours)
         self.done += 1
         return self.done >= self.total
 
@@ -233,7 +242,8 @@ class BakeJob:
         mod.forward_axis = "POS_Y"
         mod.up_axis = "POS_Z"
         if str(src.get(MODE_PROP, "POINTS")) == "POINTS":
-            add_points_modifier(obj, points_radius(src))
+            add_points_modifier(obj, points_radius(src),
+                                coloured=src.data.color_attributes.get(COLOR_ATTR) is not None)
         assert UID_PROP not in obj  # no live handler touches the baked copy
         return obj
 
@@ -272,7 +282,8 @@ def export_alembic(obj: Any, path: str, frame_start: int, frame_end: int) -> Non
     null!"), so the points modifier is off for the export (:func:`_alone_as_vertices`)."""
     with _alone_as_vertices(obj):
         bpy.ops.wm.alembic_export(filepath=path, start=frame_start, end=frame_end,
-                                  selected=True, export_hair=False, export_particles=False)
+                                  selected=True, export_hair=False, export_particles=False,
+                                  vcolors=True)
 
 
 def export_usd(obj: Any, path: str, frame_start: int, frame_end: int) -> None:
@@ -284,6 +295,7 @@ def export_usd(obj: Any, path: str, frame_start: int, frame_end: int) -> None:
     try:
         with _alone_as_vertices(obj):
             bpy.ops.wm.usd_export(filepath=path, selected_objects_only=True,
-                                  export_animation=True, export_materials=False)
+                                  export_animation=True, export_materials=False,
+                                  export_mesh_colors=True)
     finally:
         scene.frame_start, scene.frame_end = span

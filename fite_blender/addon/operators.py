@@ -39,6 +39,8 @@ PROFILE_ITEMS = [("tiny", "Tiny", "seconds; smoke tests"),
                  ("cpu", "CPU", "the best result in about half an hour on a CPU"),
                  ("paper", "Paper", "the published settings (GPU)")]
 MODE_ITEMS = [("POINTS", "Points", "the avatar's point cloud, rendered as small spheres"),
+              ("SPLATS", "Splats", "a disc per point along its predicted normal: a closed "
+                                   "surface that bakes and exports as a plain mesh"),
               ("MESH", "Mesh", "the template-topology mesh")]
 PRECISION_ITEMS = [
     ("fp32", "Float32", "full precision"),
@@ -341,6 +343,75 @@ def _active_avatar(context: Any, name: str = "") -> Any:
     if obj is None:
         raise ValueError(f"{name or 'the active object'}: not a live FITE avatar object")
     return obj
+
+
+def scan_colours(obj: Any) -> tuple[np.ndarray, np.ndarray]:
+    """World-space vertices ``[V, 3]`` and their RGBA ``[V, 4]`` (linear) of a mesh object's
+    active colour attribute (corner colours averaged per vertex)."""
+    mesh = obj.data
+    attr = mesh.color_attributes.active_color
+    if attr is None and len(mesh.color_attributes):
+        attr = mesh.color_attributes[0]
+    if attr is None:
+        raise ValueError(f"{obj.name}: the mesh has no colour attribute (import the scan "
+                         "with its vertex colours)")
+    n = len(mesh.vertices)
+    co = np.empty(n * 3, np.float32)
+    mesh.vertices.foreach_get("co", co)
+    values = np.empty(len(attr.data) * 4, np.float32)
+    attr.data.foreach_get("color", values)
+    values = values.reshape(-1, 4)
+    if attr.domain == "CORNER":
+        loops = np.empty(len(mesh.loops), np.int32)
+        mesh.loops.foreach_get("vertex_index", loops)
+        total = np.zeros((n, 4))
+        np.add.at(total, loops, values)
+        count = np.bincount(loops, minlength=n)[:, None]
+        values = (total / np.maximum(count, 1)).astype(np.float32)
+    elif attr.domain != "POINT":
+        raise ValueError(f"{obj.name}: colour attribute {attr.name!r} is on the "
+                         f"{attr.domain.lower()} domain (expected point or corner)")
+    m = np.asarray(obj.matrix_world, dtype=np.float64)
+    return co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3], values
+
+
+def colours_from_scan(avatar: Any, scan: Any) -> int:
+    """Colour ``avatar``'s points from ``scan``'s vertex colours, where they lie now (pose
+    the avatar like the scan first: a scan avatar on its fitted armature at the fitted
+    frame). Returns the number of points coloured."""
+    from fite_core.geometry.colors import transfer_colors
+
+    scan_pts, scan_rgba = scan_colours(scan)
+    m = np.asarray(avatar.matrix_world, dtype=np.float64)
+    pts = avatar_object.avatar_points(avatar).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    avatar_object.set_avatar_colours(avatar, transfer_colors(pts, scan_pts, scan_rgba))
+    return len(pts)
+
+
+class FITE_OT_colors_from_scan(Reporting, bpy.types.Operator):
+    """Colour the avatar's points from a scan's vertex colours (the avatar posed like the
+    scan)"""
+
+    bl_idname = "fite.colors_from_scan"
+    bl_label = "Colours from Scan"
+    bl_options = {"REGISTER", "UNDO"}
+    requires = ("numpy", "scipy", "fite_core")
+
+    object: StringProperty(name="Avatar", description="avatar object (default: the active "
+                                                      "or only one)")
+    scan: StringProperty(name="Scan", description="mesh object with vertex colours "
+                                                  "(default: the selected one)")
+
+    def _run(self, context):
+        avatar = _active_avatar(context, self.object)
+        scan = bpy.data.objects.get(self.scan) if self.scan else next(
+            (o for o in context.selected_objects if o.type == "MESH" and o is not avatar
+             and not avatar_object.is_avatar_object(o)), None)
+        if scan is None or scan.type != "MESH":
+            raise ValueError("choose a scan: a mesh object with vertex colours")
+        n = colours_from_scan(avatar, scan)
+        self.report({"INFO"}, f"{avatar.name}: {n} points coloured from {scan.name}")
+        return {"FINISHED"}
 
 
 class FITE_OT_bake(Reporting, ModalJob, bpy.types.Operator):
@@ -811,7 +882,8 @@ class FITE_OT_features_pca(Reporting, bpy.types.Operator):
 
 CLASSES = (
     FiteSceneSettings, FiteTrainingStatus, FITE_OT_import_motion, FITE_OT_load_avatar,
-    FITE_OT_use_shipped_avatar, FITE_OT_bake, FITE_OT_train_start, FITE_OT_train_cancel,
+    FITE_OT_use_shipped_avatar, FITE_OT_colors_from_scan, FITE_OT_bake, FITE_OT_train_start,
+    FITE_OT_train_cancel,
     FITE_OT_template_show, FITE_OT_template_weights, FITE_OT_field_slice, FITE_OT_posmaps,
     FITE_OT_features_pca,
 )

@@ -71,6 +71,7 @@ class FITE_PT_avatar(_FitePanel, bpy.types.Panel):
         layout.prop(s, "points")
         layout.prop(s, "precision")
         layout.operator("fite.load_avatar", icon="OUTLINER_OB_POINTCLOUD")
+        layout.operator("fite.colors_from_scan", icon="COLOR")
         obj = context.active_object
         live = avatar_object.live_avatar(obj) if avatar_object.is_avatar_object(obj) else None
         if live is not None:

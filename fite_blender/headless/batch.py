@@ -1,7 +1,7 @@
 """Headless entry: build a scene (motion + avatar), bake it, save it, optionally render.
 
     python -m fite_blender.headless.batch --avatar RUN --motion FILE --out scene.blend \
-        [--format pc2,abc,usd,ply] [--live] [--render DIR --frames a:b] [--mode points|mesh]
+        [--format pc2,abc,usd,ply] [--live] [--render DIR --frames a:b] [--mode points|splats|mesh]
         [--points N] [--body open]
     blender -b -P fite_blender/headless/batch.py -- --avatar RUN --motion FILE --out scene.blend
     python -m fite_blender.headless.batch --avatar RUN --motion FILE --bench [--bench-frames N]
@@ -101,7 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="AMASS .npz, a FITE/POP frame folder, or a built-in motion name")
     p.add_argument("--out", help="the .blend to write")
     p.add_argument("--body", default="open", help="'open' or an SMPL .pkl/.npz")
-    p.add_argument("--mode", choices=("points", "mesh"), default="points")
+    p.add_argument("--mode", choices=("points", "splats", "mesh"), default="points",
+                   help="points: spheres; splats: discs along the normals, baked as a mesh; "
+                        "mesh: the template-topology mesh")
     p.add_argument("--points", type=int, default=0,
                    help="points (0 = the model's; more are sampled on the template)")
     p.add_argument("--precision", choices=("fp32", "bf16", "auto"), default="auto",

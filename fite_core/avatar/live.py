@@ -16,7 +16,7 @@ from typing import Any, Protocol
 import numpy as np
 
 DEFAULT_CACHE_MB = 1024.0
-MODES: tuple[str, ...] = ("POINTS", "MESH")
+MODES: tuple[str, ...] = ("POINTS", "SPLATS", "MESH")
 
 #: One cached frame: ``(pose [72], transl [3], points [N, 3], normals [N, 3] | None)``.
 CacheEntry = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]
@@ -41,8 +41,9 @@ def _entry_bytes(entry: CacheEntry) -> int:
 class LiveAvatar:
     """A loaded avatar bound to one host object, with its per-frame cache.
 
-    ``mode`` is ``"POINTS"`` (points and normals) or ``"MESH"`` (template-topology mesh
-    vertices, no normals); ``num_points`` limits the point count (None = all).
+    ``mode`` is ``"POINTS"`` or ``"SPLATS"`` (points and normals; the host draws them as
+    spheres or as discs) or ``"MESH"`` (template-topology mesh vertices, no normals);
+    ``num_points`` limits the point count (None = all).
     ``cache[frame]`` is a :data:`CacheEntry`, least recently used first.
     """
 

@@ -77,10 +77,12 @@ print(json.dumps(out))
 '''
 
 
-def test_batch_bakes_a_scene_that_plays_where_nothing_of_fite_is(tmp_path, open_body):
+@pytest.mark.parametrize("mode", ["points", "splats"])
+def test_batch_bakes_a_scene_that_plays_where_nothing_of_fite_is(tmp_path, open_body, mode):
     """The render-farm check: batch a motion, move the folder, open the .blend in a process
     where fite_core, fite_blender and torch cannot be imported: the avatar still moves, frame
-    by frame as baked; Alembic and PLY caches are written beside it."""
+    by frame as baked; Alembic and PLY caches are written beside it. Splats bake their
+    discs, so they play there with their orientation."""
     import json
     import shutil
 
@@ -95,7 +97,8 @@ def test_batch_bakes_a_scene_that_plays_where_nothing_of_fite_is(tmp_path, open_
     out = tmp_path / "farm" / "scene.blend"
     r = subprocess.run([sys.executable, "-m", "fite_blender.headless.batch", "--avatar",
                         str(run), "--motion", str(motion), "--out", str(out), "--format",
-                        "abc,usd,ply"], capture_output=True, text=True, timeout=600, cwd=REPO)
+                        "abc,usd,ply", "--mode", mode], capture_output=True, text=True,
+                       timeout=600, cwd=REPO)
     assert r.returncode == 0, r.stderr[-2000:]
     info = json.loads(r.stdout.strip().splitlines()[-1])
     cache = out.parent / "scene_cache"

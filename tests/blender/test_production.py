@@ -252,3 +252,111 @@ def test_shipped_avatar_button_fills_the_run_folder(scene):
     assert bpy.ops.fite.use_shipped_avatar() == {"FINISHED"}
     run_dir = Path(bpy.context.scene.fite.run_dir)
     assert run_dir == shipped_avatar_dir() and (run_dir / "checkpoint.pt").is_file()
+
+
+def test_splats_are_discs_that_bake_and_export_as_a_mesh(scene, tmp_path):
+    """Splats: a disc per point, normal to its normal; the bake caches the discs (so they
+    keep their orientation from a position cache), PLY gets the points, Alembic the discs."""
+    from fite_blender.addon.avatar_object import SPLAT_RADIUS_PROP
+    from fite_blender.addon.bake import BakeJob, BakeSettings
+    from fite_core.geometry.ply import read_ply
+    from fite_core.geometry.pointcache import read_pc2
+    from fite_core.geometry.splats import SPLAT_SIDES, splat_centres
+
+    points = _fresh(scene, "POINTS")
+    bpy.context.scene.frame_set(2)
+    n = len(points.data.vertices)
+    pts = np.empty(n * 3, np.float32)
+    points.data.vertices.foreach_get("co", pts)
+    obj = _fresh(scene, "SPLATS")
+    bpy.context.scene.frame_set(2)
+    mesh = obj.data
+    assert len(mesh.vertices) == n * SPLAT_SIDES and len(mesh.polygons) == n
+    co = np.empty(len(mesh.vertices) * 3, np.float32)
+    mesh.vertices.foreach_get("co", co)
+    centres, normals = splat_centres(co.reshape(-1, 3))
+    np.testing.assert_allclose(centres, pts.reshape(-1, 3), atol=1e-5)
+    face_n = np.empty(n * 3, np.float32)
+    mesh.polygons.foreach_get("normal", face_n)
+    assert (face_n.reshape(-1, 3) * normals).sum(1).min() > 0.999  # faces along the normals
+    assert 0 < obj[SPLAT_RADIUS_PROP] < 0.1 and obj.active_material is not None
+
+    res = BakeJob(bpy.context, obj, BakeSettings(1, FRAMES, str(tmp_path), "splats", ply=True,
+                                                 alembic=True)).finish()
+    frames = read_pc2(res.pc2)
+    assert frames.shape == (FRAMES, n * SPLAT_SIDES, 3)
+    ply = read_ply(Path(res.ply_dir) / "000002.ply")
+    np.testing.assert_allclose(ply.vertices, pts.reshape(-1, 3), atol=1e-5)
+    assert ply.normals is not None and len(ply.normals) == n
+    baked = bpy.data.objects[res.baked_object]
+    assert len(baked.data.polygons) == n and baked.active_material is not None
+    bpy.context.scene.frame_set(3)
+    m = np.asarray(baked.matrix_world, dtype=np.float64)
+    want = frames[2].astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    np.testing.assert_allclose(_world_vertices(baked), want, atol=1e-5)
+    fps, fps_base = bpy.context.scene.render.fps, bpy.context.scene.render.fps_base
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.context.scene.render.fps, bpy.context.scene.render.fps_base = fps, fps_base
+    bpy.ops.wm.alembic_import(filepath=res.alembic)
+    meshes = [o for o in bpy.context.scene.objects if o.type == "MESH"]
+    assert len(meshes) == 1 and len(meshes[0].data.polygons) == n
+    bpy.context.scene.frame_set(3)
+    np.testing.assert_allclose(_world_vertices(meshes[0]), want, atol=1e-5)
+
+
+@pytest.mark.parametrize("mode", ["POINTS", "SPLATS", "MESH"])
+def test_colours_from_a_scan_survive_bake_ply_and_alembic(scene, tmp_path, mode):
+    from fite_blender.addon import operators
+    from fite_blender.addon.avatar_object import COLOR_ATTR, avatar_colours, avatar_points
+    from fite_blender.addon.bake import BakeJob, BakeSettings
+    from fite_core.geometry.ply import read_ply
+
+    obj = _fresh(scene, mode)
+    bpy.context.scene.frame_set(1)
+    m = np.asarray(obj.matrix_world, dtype=np.float64)
+    world = avatar_points(obj).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    # a "scan" whose vertices sit on the avatar's points: upper half red, lower half blue
+    upper = world[:, 2] > np.median(world[:, 2])
+    want = np.where(upper[:, None], [[0.9, 0.1, 0.1, 1.0]], [[0.1, 0.2, 0.8, 1.0]])
+    mesh = bpy.data.meshes.new("scan")
+    mesh.vertices.add(len(world))
+    mesh.vertices.foreach_set("co", world.astype(np.float32).reshape(-1))
+    attr = mesh.color_attributes.new("Col", "FLOAT_COLOR", "POINT")
+    attr.data.foreach_set("color", want.astype(np.float32).reshape(-1))
+    scan = bpy.data.objects.new("scan", mesh)
+    bpy.context.collection.objects.link(scan)
+    assert operators.colours_from_scan(obj, scan) == len(world)
+    tol = 1e-4 if mode == "POINTS" else 6e-3  # faces: 8-bit corner colours, for Alembic
+    np.testing.assert_allclose(avatar_colours(obj), want, atol=tol)
+    assert obj.active_material is not None or obj.modifiers["FITE Points"].node_group.name \
+        .endswith("(colour)")
+    bpy.context.scene.frame_set(3)  # the colours stay with the points
+    np.testing.assert_allclose(avatar_colours(obj), want, atol=tol)
+
+    res = BakeJob(bpy.context, obj, BakeSettings(1, FRAMES, str(tmp_path), "col", ply=True,
+                                                 alembic=True, usd=True)).finish()
+    baked = bpy.data.objects[res.baked_object]
+    assert baked.data.color_attributes.get(COLOR_ATTR) is not None
+    ply = read_ply(Path(res.ply_dir) / "000003.ply")
+    assert ply.colors is not None
+    np.testing.assert_allclose(ply.colors / 255.0, want, atol=1 / 255 + tol)
+    if mode == "POINTS":  # Blender's Alembic and USD exporters write no loose-vertex colours
+        return
+    step = 6 if mode == "SPLATS" else 1  # the corners of a splat's hexagon
+    for path, load in ((res.alembic, bpy.ops.wm.alembic_import),
+                       (res.usd, bpy.ops.wm.usd_import)):
+        bpy.ops.wm.read_homefile(use_empty=True)
+        load(filepath=path)
+        imported = next(o for o in bpy.context.scene.objects if o.type == "MESH")
+        attrs = list(imported.data.color_attributes)
+        assert attrs, f"{path} lost the colours"
+        got = np.empty(len(attrs[0].data) * 4, np.float32)
+        attrs[0].data.foreach_get("color", got)
+        got = got.reshape(-1, 4)
+        if attrs[0].domain == "CORNER":  # back to one colour per vertex
+            loops = np.empty(len(imported.data.loops), np.int32)
+            imported.data.loops.foreach_get("vertex_index", loops)
+            per_vertex = np.zeros((len(imported.data.vertices), 4), np.float32)
+            per_vertex[loops] = got
+            got = per_vertex
+        np.testing.assert_allclose(got[::step, :3], want[:, :3], atol=tol)
