@@ -52,6 +52,9 @@ NODE_GROUP = "FITE Mesh to Points"
 COLOR_NODE_GROUP = "FITE Mesh to Points (colour)"
 MATERIAL = "FITE Points"
 COLOR_MATERIAL = "FITE Colour"
+COLORS_FILE = "colors.npz"
+"""Beside a run's checkpoint: the per-point colours given to its avatar objects, by point
+set (``points_N`` / ``mesh_N``), so the next object of that run gets them too."""
 SURFACE_MATERIAL = "FITE Surface"
 POINTS_MODIFIER = "FITE Points"
 DEFAULT_RADIUS = 0.004
@@ -252,6 +255,37 @@ def set_avatar_colours(obj: Any, colours: np.ndarray) -> None:
     mesh.update()
 
 
+def _colours_key(mode: str, count: int) -> str:
+    return f"{'mesh' if mode == 'MESH' else 'points'}_{count}"
+
+
+def save_run_colours(obj: Any, colours: np.ndarray) -> Path | None:
+    """Keep ``colours [N, 4]`` of an avatar object in its run folder (:data:`COLORS_FILE`),
+    beside those of its other point sets; None when the object has no run folder."""
+    from fite_core.fileio import load_npz, save_npz_atomic
+
+    run = str(obj.get(RUN_PROP, ""))
+    if not run:
+        return None
+    path = Path(run) / COLORS_FILE
+    kept = dict(load_npz(path)) if path.exists() else {}
+    kept[_colours_key(str(obj.get(MODE_PROP, "POINTS")), len(colours))] = \
+        np.asarray(colours, np.float32)
+    save_npz_atomic(path, **kept)
+    return path
+
+
+def run_colours(run_dir: str | Path, mode: str, count: int) -> np.ndarray | None:
+    """The colours kept for ``count`` points (or mesh vertices) of ``mode`` in a run
+    folder, None when there are none."""
+    from fite_core.fileio import load_npz
+
+    path = Path(run_dir) / COLORS_FILE
+    if not run_dir or not path.exists():
+        return None
+    return load_npz(path).get(_colours_key(mode, count))
+
+
 def avatar_colours(obj: Any) -> np.ndarray | None:
     """The per-point RGBA ``[N, 4]`` of an avatar object (or its baked copy), None without."""
     from fite_core.geometry.splats import SPLAT_SIDES
@@ -439,6 +473,9 @@ def create_avatar_object(
         add_points_modifier(obj, splat_radius(pts) if radius is None else radius)
     else:
         mesh.materials.append(surface_material())
+    kept = run_colours(run_dir, mode, len(pts))
+    if kept is not None:  # coloured from a scan before
+        set_avatar_colours(obj, kept)
     hide_body_meshes(armature)
     live.store(context.scene.frame_current, pose, transl, pts, nrm)
     runtime().live[uid] = live

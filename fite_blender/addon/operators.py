@@ -378,13 +378,17 @@ def scan_colours(obj: Any) -> tuple[np.ndarray, np.ndarray]:
 def colours_from_scan(avatar: Any, scan: Any) -> int:
     """Colour ``avatar``'s points from ``scan``'s vertex colours, where they lie now (pose
     the avatar like the scan first: a scan avatar on its fitted armature at the fitted
-    frame). Returns the number of points coloured."""
+    frame), and keep the colours in its run folder for the run's next avatar objects.
+    Returns the number of points coloured."""
     from fite_core.geometry.colors import transfer_colors
 
+    bpy.context.view_layer.update()  # world matrices of objects made just now
     scan_pts, scan_rgba = scan_colours(scan)
     m = np.asarray(avatar.matrix_world, dtype=np.float64)
     pts = avatar_object.avatar_points(avatar).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
-    avatar_object.set_avatar_colours(avatar, transfer_colors(pts, scan_pts, scan_rgba))
+    colours = transfer_colors(pts, scan_pts, scan_rgba)
+    avatar_object.set_avatar_colours(avatar, colours)
+    avatar_object.save_run_colours(avatar, colours)
     return len(pts)
 
 

@@ -28,7 +28,7 @@ import bpy
 from bpy.props import PointerProperty
 
 from .bake import absolute_folder
-from .operators import failure_message, load_avatar_onto
+from .operators import colours_from_scan, failure_message, load_avatar_onto
 from .preferences import runtime
 from .scan import (
     SUBJECT,
@@ -169,8 +169,9 @@ def cancel_scan_avatar() -> bool:
 
 
 def finish_scan_avatar(context: Any, job: ScanAvatarJob) -> tuple[Any, dict]:
-    """Load a finished job's avatar onto the fitted armature; returns ``(object, the JSON
-    line)``. A failed job raises with the subprocess's message (its folder stays)."""
+    """Load a finished job's avatar onto the fitted armature, coloured from the scan when
+    the scan has vertex colours; returns ``(object, the JSON line)``. A failed job raises
+    with the subprocess's message (its folder stays)."""
     if _job() is job:
         runtime().scan_avatar = None
     job.process.wait()
@@ -193,8 +194,13 @@ def finish_scan_avatar(context: Any, job: ScanAvatarJob) -> tuple[Any, dict]:
     obj = load_avatar_onto(context, job.out, rig[0], fite.mode, fite.points,
                            name="FITE Scan Avatar", precision=fite.precision)
     fite.run_dir = str(job.out)
+    scan = settings(context).scan
+    coloured = ""
+    if scan is not None and scan.type == "MESH" and len(scan.data.color_attributes):
+        colours_from_scan(obj, scan)  # the avatar stands in the scan's pose here
+        coloured = ", coloured from the scan"
     status.message = (f"avatar {job.out.name}: {info['points']} points, "
-                      f"{info['total_s']:.0f} s")
+                      f"{info['total_s']:.0f} s{coloured}")
     return obj, info
 
 

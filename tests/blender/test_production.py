@@ -8,6 +8,7 @@ AMASS motions off their path, the batch render's look, the training panel's stag
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -43,13 +44,14 @@ def scene(tmp_path_factory):
     addon.unregister()
 
 
-def _fresh(scene, mode="POINTS"):
-    """A new file with the motion imported and the avatar loaded; returns the avatar."""
+def _fresh(scene, mode="POINTS", run=None):
+    """A new file with the motion imported and the avatar (of ``run``, default the
+    module's) loaded; returns the avatar."""
     from fite_blender.addon import operators
 
     bpy.ops.wm.read_homefile(use_empty=True)
     arm = operators.import_motion(bpy.context, scene["motion"], "open")
-    return operators.load_avatar_onto(bpy.context, scene["run"], arm, mode)
+    return operators.load_avatar_onto(bpy.context, run or scene["run"], arm, mode)
 
 
 def _world_vertices(obj) -> np.ndarray:
@@ -311,7 +313,9 @@ def test_colours_from_a_scan_survive_bake_ply_and_alembic(scene, tmp_path, mode)
     from fite_blender.addon.bake import BakeJob, BakeSettings
     from fite_core.geometry.ply import read_ply
 
-    obj = _fresh(scene, mode)
+    run = tmp_path / "run"  # the colours are kept in the run: not in the module's
+    shutil.copytree(scene["run"], run)
+    obj = _fresh(scene, mode, run)
     bpy.context.scene.frame_set(1)
     m = np.asarray(obj.matrix_world, dtype=np.float64)
     world = avatar_points(obj).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
@@ -332,6 +336,9 @@ def test_colours_from_a_scan_survive_bake_ply_and_alembic(scene, tmp_path, mode)
         .endswith("(colour)")
     bpy.context.scene.frame_set(3)  # the colours stay with the points
     np.testing.assert_allclose(avatar_colours(obj), want, atol=tol)
+    again = operators.load_avatar_onto(bpy.context, run, obj.parent, mode)
+    np.testing.assert_allclose(avatar_colours(again), want, atol=tol)  # kept in the run
+    bpy.data.objects.remove(again)
 
     res = BakeJob(bpy.context, obj, BakeSettings(1, FRAMES, str(tmp_path), "col", ply=True,
                                                  alembic=True, usd=True)).finish()

@@ -367,12 +367,32 @@ def test_make_avatar_loads_on_the_fitted_armature_and_bakes(env, tiny_avatar, tm
     assert s.result_dir, "needs the fit of the earlier tests"
     s.prior_dir, s.avatar_profile = str(tiny_avatar.run), "tiny"
     out = tmp_path / "avatar"
+    # the scan has vertex colours: red above its middle height, blue below
+    from fite_blender.addon.avatar_object import avatar_colours, avatar_points
+
+    scan_mesh = env["scan"].data
+    co = np.empty(len(scan_mesh.vertices) * 3, np.float32)
+    scan_mesh.vertices.foreach_get("co", co)
+    world = np.asarray(env["scan"].matrix_world, dtype=np.float64)
+    z = (co.reshape(-1, 3) @ world[:3, :3].T + world[:3, 3])[:, 2]
+    middle = float(np.median(z))
+    red = (z > middle)[:, None]
+    col = scan_mesh.color_attributes.new("Col", "FLOAT_COLOR", "POINT")
+    col.data.foreach_set("color", np.where(red, [[1.0, 0, 0, 1]], [[0, 0, 1.0, 1]])
+                         .astype(np.float32).reshape(-1))
     t0 = time.perf_counter()
     assert bpy.ops.fite.scan_avatar(directory=str(out)) == {"FINISHED"}
     env["avatar_s"] = time.perf_counter() - t0
     obj = bpy.data.objects["FITE Scan Avatar"]
     arm, _ = _rig()
     assert obj.parent == arm and obj["fite_run_dir"] == str(out)
+    rgba = avatar_colours(obj)
+    assert rgba is not None and "coloured from the scan" in \
+        bpy.context.window_manager.fite_scan_avatar_status.message
+    m = np.asarray(obj.matrix_world, dtype=np.float64)
+    az = (avatar_points(obj) @ m[:3, :3].T + m[:3, 3])[:, 2]
+    top, bottom = az > middle + 0.1, az < middle - 0.1
+    assert rgba[top, 0].mean() > 0.9 and rgba[bottom, 2].mean() > 0.9
     assert bpy.context.scene.fite.run_dir == str(out)
     assert (out / "subject" / "subject.toml").is_file() and (out / "checkpoint.pt").is_file()
     assert Avatar.load(out).subjects == ["subject"]
@@ -382,6 +402,7 @@ def test_make_avatar_loads_on_the_fitted_armature_and_bakes(env, tiny_avatar, tm
                    root_joint=env["body"].joints[0])
     walker = operators.import_motion(bpy.context, motion, "open")
     moved = operators.load_avatar_onto(bpy.context, out, walker, "POINTS")
+    np.testing.assert_allclose(avatar_colours(moved), rgba, atol=1e-6)  # kept in the run
     assert bpy.ops.fite.bake(object=moved.name, directory=str(tmp_path / "bake"),
                              frame_start=1, frame_end=4, name="Walk") == {"FINISHED"}
     frames = read_pc2(tmp_path / "bake" / "Walk.pc2")
