@@ -388,7 +388,10 @@ def colours_from_scan(avatar: Any, scan: Any) -> int:
     pts = avatar_object.avatar_points(avatar).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
     colours = transfer_colors(pts, scan_pts, scan_rgba)
     avatar_object.set_avatar_colours(avatar, colours)
-    avatar_object.save_run_colours(avatar, colours)
+    try:
+        avatar_object.save_run_colours(avatar, colours)
+    except OSError as exc:  # a read-only run (an installed package): the object keeps them
+        print(f"FITE: colours of {avatar.name!r} not kept in its run folder: {exc}")
     return len(pts)
 
 

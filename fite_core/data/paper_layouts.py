@@ -347,7 +347,13 @@ def read_packed_frame(path: Path, num_vertices: int, num_points: int | None = No
                         expected="non-zero normals", found=f"{int((norms < 1e-6).sum())} rows")
     return {"scan_pc": pc.astype(np.float32), "scan_n": (n / norms[:, None]).astype(np.float32),
             "body_verts": verts.astype(np.float32),
-            "scan_name": str(np.asarray(data["scan_name"]).reshape(-1)[0])}
+            "scan_name": _text(data["scan_name"])}
+
+
+def _text(value: Any) -> str:
+    """A name stored as a numpy string (or bytes) array, as text."""
+    item = np.asarray(value).reshape(-1)[0] if np.asarray(value).size else ""
+    return item.decode("utf-8", "replace") if isinstance(item, bytes) else str(item)
 
 
 def _read_params(folder: Path, keys: list[str], split: str) -> tuple[np.ndarray, Path]:
