@@ -416,13 +416,17 @@ def import_pop_packed(config: PopImportConfig, out: str | Path, progress: bool =
     body_path = None if config.body == "open" else Path(config.body).expanduser().resolve()
     body = load_body(body_path if body_path is not None else "open")
     paths = [p for split in POP_SPLITS for p in official[split]]
-    frames, num_points = [], None
-    for p in progress_bar(paths, "check frames", quiet=not progress):
-        frames.append(read_packed_frame(p, body.num_vertices, num_points))
-        num_points = len(frames[-1]["scan_pc"])
+    # only the bodies stay in memory: the points are read again when each frame is written
+    body_verts = np.empty((len(paths), body.num_vertices, 3), np.float32)
+    scan_names, num_points = [], None
+    for k, p in enumerate(progress_bar(paths, "check frames", quiet=not progress)):
+        frame = read_packed_frame(p, body.num_vertices, num_points)
+        num_points = len(frame["scan_pc"])
+        body_verts[k] = frame["body_verts"]
+        scan_names.append(frame["scan_name"])
     # frame files are named after scan_name (as POP names its outputs), else the file
-    names = [f["scan_name"] if f["scan_name"] and "/" not in f["scan_name"] else p.stem
-             for f, p in zip(frames, paths, strict=True)]
+    names = [n if n and "/" not in n else p.stem
+             for n, p in zip(scan_names, paths, strict=True)]
     by_split = {split: [_PackedFrame(f"{n}.npz", i) for i, (n, p) in
                         enumerate(zip(names, paths, strict=True)) if p.parent.name == split]
                 for split in POP_SPLITS}
@@ -435,9 +439,8 @@ def import_pop_packed(config: PopImportConfig, out: str | Path, progress: bool =
         known = np.stack([_read_params(folder, [n, p.stem], p.parent.name)[0]
                           for n, p in zip(names, paths, strict=True)])
     t_fit = time.perf_counter()
-    with progress_counter("fit body", len(frames), quiet=not progress) as show:
-        fit = fit_body_to_vertices(body, np.stack([f["body_verts"] for f in frames]),
-                                   pose=known, tick=show)
+    with progress_counter("fit body", len(paths), quiet=not progress) as show:
+        fit = fit_body_to_vertices(body, body_verts, pose=known, tick=show)
     t_fit = time.perf_counter() - t_fit
     res_mean, res_max = float(fit.residual.mean()), float(fit.residual.max())
     if res_mean > MAX_BODY_RESIDUAL:
@@ -454,7 +457,7 @@ def import_pop_packed(config: PopImportConfig, out: str | Path, progress: bool =
             (tmp / split).mkdir(parents=True, exist_ok=True)
             for item in progress_bar(items, f"surfaces {split}", quiet=not progress):
                 i = item.index
-                f = frames[i]
+                f = read_packed_frame(paths[i], body.num_vertices, num_points)
                 t = time.perf_counter()
                 verts, faces = poisson_surface(f["scan_pc"], f["scan_n"], config.depth)
                 t_rec += time.perf_counter() - t
@@ -474,7 +477,7 @@ def import_pop_packed(config: PopImportConfig, out: str | Path, progress: bool =
                                        "val": [p.name for p in layout["val"]]})
         save_config(dataclasses.replace(config, root=str(root.resolve())), tmp / IMPORT_FILE)
     seconds = time.perf_counter() - t0
-    n = len(frames)
+    n = len(paths)
     return {"subject": str(out), "name": name,
             "body": "open" if body_path is None else str(body_path), "shape": shape,
             "poses": source, "body_residual_mm": round(res_mean * 1e3, 4),
