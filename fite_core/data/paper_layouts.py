@@ -356,12 +356,14 @@ def _text(value: Any) -> str:
     return item.decode("utf-8", "replace") if isinstance(item, bytes) else str(item)
 
 
-def _read_params(folder: Path, keys: list[str], split: str) -> tuple[np.ndarray, Path]:
-    """``pose [72]`` of the first of ``keys`` with a ``KEY.npz`` below ``folder``, not below
-    a folder named for another split than ``split``."""
+def _read_params(folder: Path, index: dict[str, list[Path]], keys: list[str], split: str
+                 ) -> tuple[np.ndarray, Path]:
+    """``pose [72]`` of the first of ``keys`` with a ``KEY.npz`` below ``folder`` (``index``:
+    the files below it by stem), not below a folder named for another split than
+    ``split``."""
     for key in keys:
         hits = []
-        for h in sorted(folder.rglob(f"{key}.npz")):
+        for h in index.get(key, []):
             splits = set(h.relative_to(folder).parts[:-1]) & set(POP_SPLITS)
             if not splits or split in splits:  # not below another split's folder
                 hits.append(h)
@@ -436,7 +438,10 @@ def import_pop_packed(config: PopImportConfig, out: str | Path, progress: bool =
     known = None
     if config.params:
         folder = Path(config.params).expanduser()
-        known = np.stack([_read_params(folder, [n, p.stem], p.parent.name)[0]
+        index: dict[str, list[Path]] = {}
+        for h in sorted(folder.rglob("*.npz")):  # one walk, then a lookup per frame
+            index.setdefault(h.name[:-len(".npz")], []).append(h)
+        known = np.stack([_read_params(folder, index, [n, p.stem], p.parent.name)[0]
                           for n, p in zip(names, paths, strict=True)])
     t_fit = time.perf_counter()
     with progress_counter("fit body", len(paths), quiet=not progress) as show:
