@@ -167,6 +167,15 @@ def relative_transforms(
 
 
 
+def pose_corrective_offsets(posedirs: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """SMPL's pose-dependent vertex offsets ``[B, V, 3]``: ``posedirs [V, 3, 207]`` applied to
+    the rotation matrices of joints 1..23, less the identity, of ``pose [B, 72]``."""
+    b = pose.shape[0]
+    rots = axis_angle_to_matrix(pose.reshape(b, 24, 3))[:, 1:]
+    feat = (rots - torch.eye(3, dtype=rots.dtype)).reshape(b, -1)
+    return (feat @ posedirs.reshape(-1, feat.shape[1]).T).reshape(b, -1, 3)
+
+
 @dataclasses.dataclass
 class PosedBody:
     """Output of :func:`pose_body`: ``vertices [B,V,3]``, ``joints [B,24,3]``,
@@ -196,10 +205,8 @@ def pose_body(
                             expected=f"[{b},3]", found=str(list(transl_t.shape)))
     verts = torch.as_tensor(body.vertices)[None].expand(b, -1, -1)
     if pose_correctives and body.posedirs is not None:
-        rots = axis_angle_to_matrix(pose_t.reshape(b, 24, 3))[:, 1:]
-        feat = (rots - torch.eye(3)).reshape(b, -1)
-        pd = torch.as_tensor(body.posedirs, dtype=torch.float32).reshape(-1, feat.shape[1])
-        verts = verts + (feat @ pd.T).reshape(b, -1, 3)
+        verts = verts + pose_corrective_offsets(
+            torch.as_tensor(body.posedirs, dtype=torch.float32), pose_t)
     transforms, posed_joints = joint_transforms(pose_t, torch.as_tensor(body.joints),
                                                 body.parents)
     w = torch.as_tensor(body.weights)

@@ -24,7 +24,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from fite_core.body.lbs import joint_transforms
+from fite_core.body.lbs import joint_transforms, pose_corrective_offsets, skin_points
 from fite_core.body.model import BodyModel
 from fite_core.errors import FiteError
 from fite_core.geometry.rotations import axis_angle_to_matrix, matrix_to_axis_angle
@@ -66,7 +66,7 @@ class _Poser:
         self.body = body
         self.space = body.shape_space
         self.v0, self.j0, self.weights = t64(body.vertices), t64(body.joints), t64(body.weights)
-        self.posedirs = None if body.posedirs is None else t64(body.posedirs).reshape(-1, 23 * 9)
+        self.posedirs = None if body.posedirs is None else t64(body.posedirs)
         if self.space is not None:
             self.off0 = t64(self.space.offsets(body.shape_values))
             self.reg = t64(self.space.regressor)
@@ -83,20 +83,22 @@ class _Poser:
         delta = self.space.offsets(self.clamp(shape)) - self.off0
         return self.v0 + delta, self.j0 + self.reg @ delta
 
+    def corrected(self, shape: torch.Tensor, pose: torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rest vertices with the pose correctives ``[B, V, 3]`` and rest joints ``[24, 3]``
+        of ``shape [S]`` for ``pose [B, 72]``."""
+        verts, joints = self.rest(shape)
+        verts = verts[None].expand(pose.shape[0], -1, -1)
+        if self.posedirs is not None:
+            verts = verts + pose_corrective_offsets(self.posedirs, pose)
+        return verts, joints
+
     def posed(self, shape: torch.Tensor, pose: torch.Tensor, transl: torch.Tensor
               ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(vertices [B, V, 3], joints [B, 24, 3])`` for ``pose [B, 72]``, ``transl [B, 3]``."""
-        verts, joints = self.rest(shape)
-        b = pose.shape[0]
-        verts = verts[None].expand(b, -1, -1)
-        if self.posedirs is not None:
-            rots = axis_angle_to_matrix(pose.reshape(b, 24, 3))[:, 1:]
-            feat = (rots - torch.eye(3, dtype=pose.dtype)).reshape(b, -1)
-            verts = verts + (feat @ self.posedirs.T).reshape(b, -1, 3)
+        verts, joints = self.corrected(shape, pose)
         tfs, posed_joints = joint_transforms(pose, joints, self.body.parents)
-        blend = (self.weights @ tfs.reshape(b, 24, 16)).reshape(b, -1, 4, 4)
-        out = (blend[..., :3, :3] @ verts[..., None])[..., 0] + blend[..., :3, 3]
-        return out + transl[:, None], posed_joints + transl[:, None]
+        return skin_points(verts, self.weights, tfs, transl), posed_joints + transl[:, None]
 
 
 def _kabsch(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -188,12 +190,7 @@ def _gauss_newton(poser: _Poser, shape: torch.Tensor, pose: torch.Tensor,
         # squared metres: 1 um rms, about where float32 vertices stop the cost falling
         floor = v * (b if fit_shape else 1) * 1e-12
         for _ in range(iterations):
-            rest, joints = poser.rest(shape)
-            verts = rest[None].expand(b, -1, -1)
-            if poser.posedirs is not None:
-                rots = axis_angle_to_matrix(pose.reshape(b, 24, 3))[:, 1:]
-                feat = (rots - eye3).reshape(b, -1)
-                verts = verts + (feat @ poser.posedirs.T).reshape(b, -1, 3)
+            verts, joints = poser.corrected(shape, pose)
             tfs, pj = joint_transforms(pose, joints, parents)
             # x_k(v): the vertex moved by joint k's transform alone, [B, V, 24, 3]
             x = torch.einsum("bkxy,bvy->bvkx", tfs[..., :3, :3], verts) + tfs[:, None, :, :3, 3]
