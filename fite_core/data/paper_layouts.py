@@ -22,6 +22,7 @@ import os
 import re
 import shutil
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -185,15 +186,19 @@ def _check_out(out: Path) -> None:
                         expected="a new or empty folder")
 
 
+def _check_split(rule: str) -> None:
+    if rule not in SPLIT_CHOICES:
+        raise FiteError("unknown split rule", field="--split-like",
+                        expected=" or ".join(SPLIT_CHOICES), found=rule)
+
+
 def _split_layout(train: list, test: list, rule: str, where: Path
                   ) -> tuple[dict[str, list], dict[str, list[str]]]:
     """The subject's ``{train, test}`` frames (paths, or anything with a ``.name``) and the
     ``splits.toml`` lists of frame file names by kind, from the official splits by ``rule``
     (``official`` or ``paper``: every second train frame trained on, the rest held out as
     interpolation; the official test frames are extrapolation)."""
-    if rule not in SPLIT_CHOICES:
-        raise FiteError("unknown split rule", field="--split-like",
-                        expected=" or ".join(SPLIT_CHOICES), found=rule)
+    _check_split(rule)
     if rule == "paper":
         layout = {"train": train[::2], "test": train[1::2] + test}
         kinds = {"interpolation": [p.name for p in train[1::2]],
@@ -203,8 +208,7 @@ def _split_layout(train: list, test: list, rule: str, where: Path
         kinds = {"interpolation": [], "extrapolation": [p.name for p in test]}
     # (file names, not stems: the layouts' names have dots, "NAME.motion.00020.npz")
     for split, items in layout.items():
-        names = [p.name for p in items]
-        twice = sorted({n for n in names if names.count(n) > 1})
+        twice = sorted(n for n, c in Counter(p.name for p in items).items() if c > 1)
         if twice:
             raise FiteError("two frames of the same name would land in one split",
                             path=where, field=split, expected="distinct frame file names",
@@ -221,6 +225,7 @@ def import_fite_layout(config: FiteImportConfig, out: str | Path, progress: bool
     body's residual (mm), seconds in all and per frame.
     """
     t0 = time.perf_counter()
+    _check_split(config.split)
     root, name, out = Path(config.root), config.subject, Path(out)
     _check_out(out)
     scans = root / "data_scans" / name
@@ -325,7 +330,7 @@ def read_packed_frame(path: Path, num_vertices: int, num_points: int | None = No
     """One packed frame, checked: ``scan_pc``/``scan_n [N, 3]``, ``scan_name``,
     ``body_verts [V, 3]`` and ``vtransf [V, 3, 3]`` (V: the body model's vertices)."""
     data = load_frame_arrays(path)
-    pc = require_array(data, "scan_pc", path, (num_points, 3))
+    pc = require_array(data, "scan_pc", path, (None, 3))
     n = require_array(data, "scan_n", path, (len(pc), 3))
     if num_points is not None and len(pc) != num_points:
         raise FiteError("point count differs from the other frames", path=path,
@@ -352,12 +357,13 @@ def read_packed_frame(path: Path, num_vertices: int, num_points: int | None = No
 
 def _text(value: Any) -> str:
     """A name stored as a numpy string (or bytes) array, as text."""
-    item = np.asarray(value).reshape(-1)[0] if np.asarray(value).size else ""
+    flat = np.asarray(value).reshape(-1)
+    item = flat[0] if flat.size else ""
     return item.decode("utf-8", "replace") if isinstance(item, bytes) else str(item)
 
 
 def _read_params(folder: Path, index: dict[str, list[Path]], keys: list[str], split: str
-                 ) -> tuple[np.ndarray, Path]:
+                 ) -> np.ndarray:
     """``pose [72]`` of the first of ``keys`` with a ``KEY.npz`` below ``folder`` (``index``:
     the files below it by stem), not below a folder named for another split than
     ``split``."""
@@ -376,14 +382,14 @@ def _read_params(folder: Path, index: dict[str, list[Path]], keys: list[str], sp
             path = hits[0]
             data = load_npz(path)
             if "pose" in data:
-                return require_array(data, "pose", path, (72,)).astype(np.float64), path
+                return require_array(data, "pose", path, (72,)).astype(np.float64)
             if "body_pose" in data and np.asarray(data["body_pose"]).size == 63:
                 raise FiteError("SMPL-X parameters: this project models SMPL's 24 joints",
                                 path=path, field="body_pose", expected="[69] (SMPL)",
                                 found="[63] (SMPL-X)")
             root = require_array(data, "global_orient", path, (3,))
             body = require_array(data, "body_pose", path, (69,))
-            return np.concatenate([root, body]).astype(np.float64), path
+            return np.concatenate([root, body]).astype(np.float64)
     raise FiteError("no parameters for the frame", path=folder, field="--params",
                     expected=" or ".join(dict.fromkeys(f"{k}.npz" for k in keys)),
                     found="none")
@@ -410,6 +416,7 @@ def import_pop_packed(config: PopImportConfig, out: str | Path, progress: bool =
     t0 = time.perf_counter()
     root, out = Path(config.root), Path(out)
     _check_out(out)
+    _check_split(config.split)
     name = config.name or root.name
     official = {split: _frames(root / split) for split in POP_SPLITS}
     if not official["train"]:
@@ -441,7 +448,7 @@ def import_pop_packed(config: PopImportConfig, out: str | Path, progress: bool =
         index: dict[str, list[Path]] = {}
         for h in sorted(folder.rglob("*.npz")):  # one walk, then a lookup per frame
             index.setdefault(h.name[:-len(".npz")], []).append(h)
-        known = np.stack([_read_params(folder, index, [n, p.stem], p.parent.name)[0]
+        known = np.stack([_read_params(folder, index, [n, p.stem], p.parent.name)
                           for n, p in zip(names, paths, strict=True)])
     t_fit = time.perf_counter()
     with progress_counter("fit body", len(paths), quiet=not progress) as show:
@@ -502,8 +509,6 @@ def write_pop_packed(subject: str | Path, out: str | Path, params: str | Path | 
     ``scan_pc``, ``scan_n``, ``scan_name``, ``body_verts``, ``vtransf``), and with ``params``
     its poses and translations as ``params/{train,test}/NAME.npz`` (``pose``, ``transl``):
     the files the import is tested on, the licensed data being out of reach."""
-    import torch
-
     from fite_core.body.lbs import pose_body
     from fite_core.data.subject import open_subject
 
@@ -515,9 +520,8 @@ def write_pop_packed(subject: str | Path, out: str | Path, params: str | Path | 
         for path in sub.frame_paths(split):
             frame = sub.load_frame(path)
             posed = pose_body(body, frame.pose[None], frame.transl[None])
-            with torch.no_grad():
-                verts = posed.vertices[0].numpy().astype(np.float32)
-                rot = posed.transforms[0, :, :3, :3].numpy().astype(np.float32)
+            verts = posed.vertices[0].numpy().astype(np.float32)
+            rot = posed.transforms[0, :, :3, :3].numpy().astype(np.float32)
             save_npz_atomic(out / split / f"{frame.name}.npz", scan_pc=frame.scan_pc,
                             scan_n=frame.scan_n, scan_name=np.array(frame.name),
                             body_verts=verts, vtransf=rot)
