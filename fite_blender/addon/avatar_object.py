@@ -210,7 +210,8 @@ def avatar_points(obj: Any) -> np.ndarray:
     return co
 
 
-def _corner_vertices(mesh: Any) -> np.ndarray:
+def corner_vertices(mesh: Any) -> np.ndarray:
+    """``[L]`` int32: the vertex of each face corner (loop) of ``mesh``."""
     loops = np.empty(len(mesh.loops), np.int32)
     mesh.loops.foreach_get("vertex_index", loops)
     return loops
@@ -238,7 +239,7 @@ def set_avatar_colours(obj: Any, colours: np.ndarray) -> None:
         mesh.color_attributes.remove(old)
     if len(mesh.polygons):
         attr = mesh.color_attributes.new(COLOR_ATTR, "BYTE_COLOR", "CORNER")
-        colours = colours[_corner_vertices(mesh)]
+        colours = colours[corner_vertices(mesh)]
     else:
         attr = mesh.color_attributes.new(COLOR_ATTR, "FLOAT_COLOR", "POINT")
     attr.data.foreach_set("color", np.ascontiguousarray(colours).reshape(-1))
@@ -299,7 +300,7 @@ def avatar_colours(obj: Any) -> np.ndarray | None:
     values = values.reshape(-1, 4)
     if attr.domain == "CORNER":
         out = np.zeros((len(mesh.vertices), 4), np.float32)
-        out[_corner_vertices(mesh)] = values
+        out[corner_vertices(mesh)] = values
         values = out
     return values[::SPLAT_SIDES] if obj.get(MODE_PROP) == "SPLATS" else values
 
@@ -374,13 +375,14 @@ def points_radius(obj: Any) -> float:
     return float(mod.get(ident, DEFAULT_RADIUS))
 
 
-def splat_radius(points: np.ndarray) -> float:
-    """A sphere radius for ``points [N, 3]`` that closes the surface they sample
-    (:data:`SPLAT_COVERAGE` x their median spacing; :data:`DEFAULT_RADIUS` for one point)."""
+def splat_radius(points: np.ndarray, coverage: float = SPLAT_COVERAGE) -> float:
+    """A sphere (or, with :data:`DISC_COVERAGE`, disc) radius for ``points [N, 3]`` that
+    closes the surface they sample (``coverage`` x their median spacing;
+    :data:`DEFAULT_RADIUS` for one point)."""
     from fite_core.geometry.sampling import point_spacing
 
     spacing = point_spacing(points)
-    return SPLAT_COVERAGE * spacing if spacing > 0 else DEFAULT_RADIUS
+    return coverage * spacing if spacing > 0 else DEFAULT_RADIUS
 
 
 def surface_material() -> Any:
@@ -450,7 +452,7 @@ def create_avatar_object(
         from fite_core.geometry.splats import splat_faces, splat_vertices
 
         disc_radius = float(radius) if radius is not None else \
-            splat_radius(pts) * DISC_COVERAGE / SPLAT_COVERAGE
+            splat_radius(pts, DISC_COVERAGE)
         mesh = new_faces_mesh(name, splat_vertices(pts, nrm, disc_radius),
                               splat_faces(len(pts)))
     else:

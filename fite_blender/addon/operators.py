@@ -362,8 +362,7 @@ def scan_colours(obj: Any) -> tuple[np.ndarray, np.ndarray]:
     attr.data.foreach_get("color", values)
     values = values.reshape(-1, 4)
     if attr.domain == "CORNER":
-        loops = np.empty(len(mesh.loops), np.int32)
-        mesh.loops.foreach_get("vertex_index", loops)
+        loops = avatar_object.corner_vertices(mesh)
         total = np.zeros((n, 4))
         np.add.at(total, loops, values)
         count = np.bincount(loops, minlength=n)[:, None]
