@@ -546,3 +546,82 @@ fine_steps = 8
 limb_steps = 3
 height_steps = 3
 """
+
+
+# ------------------------------------------------------------------ SMPL-X layout
+
+def smplx_arrays(body: BodyModel, seed: int = 0, face: bool = True) -> dict[str, np.ndarray]:
+    """``body`` written in SMPL-X's file layout: 55 joints (``kintree_table [2,55]``,
+    ``weights [V,55]``, ``J_regressor [55,V]``, ``posedirs [V,3,486]``, ``shapedirs [V,3,20]``,
+    10 shape + 10 expression blend shapes). The head's weight is shared with the jaw and the
+    eyes, each hand's with its 15 finger joints (placed at vertices near the hand joint).
+    ``face=False``: SMPL-H's layout instead (no jaw or eyes: 52 joints, 16 betas)."""
+    rng = np.random.default_rng(seed)
+    v = body.num_vertices
+    verts = body.vertices.astype(np.float64)
+    parents = [*SMPL_PARENTS[:22], *([15, 15, 15] if face else [])]  # jaw, eyes
+    for wrist in (20, 21):  # five chains of three finger joints per hand
+        for _ in range(5):
+            base = len(parents)
+            parents += [wrist, base, base + 1]
+    nj = len(parents)
+    reg = np.zeros((nj, v))
+    reg[:22] = body.shape_space.regressor[:22] if body.shape_space is not None else 0.0
+    if body.shape_space is None:
+        for j in range(22):
+            reg[j, np.argsort(np.linalg.norm(verts - body.joints[j], axis=1))[:4]] = 0.25
+    w = np.zeros((v, nj))
+    w[:, :22] = body.weights[:, :22]
+    if face:
+        near_head = np.argsort(np.linalg.norm(verts - body.joints[15], axis=1))
+        for k, j in enumerate((22, 23, 24)):  # jaw and eyes at vertices near the head
+            reg[j, near_head[10 + k]] = 1.0
+        head = w[:, 15].copy()
+        share = np.clip((verts[:, 2] - body.joints[15, 2]) * 8.0, 0.0, 0.6)  # the face
+        w[:, 15] = head * (1 - share)
+        w[:, 22], w[:, 23], w[:, 24] = head * share * 0.6, head * share * 0.2, head * share * 0.2
+    first_finger = nj - 30
+    for hand, first in ((22, first_finger), (23, first_finger + 15)):
+        near = np.argsort(np.linalg.norm(verts - body.joints[hand], axis=1))
+        joints = np.arange(first, first + 15)
+        for k, j in enumerate(joints):
+            reg[j, near[k * 3]] = 1.0
+        pos = verts[near[np.arange(15) * 3]]
+        d = np.linalg.norm(verts[:, None] - pos[None], axis=-1)
+        part = np.exp(-d / 0.01)
+        part /= part.sum(1, keepdims=True)
+        w[:, joints] = body.weights[:, hand:hand + 1] * part
+    kt = np.array([parents, list(range(nj))], dtype=np.int64)
+    kt[0, 0] = 4294967295
+    posedirs = rng.normal(size=(v, 3, nj - 1, 9)) * 0.002
+    posedirs[:, :, 21:] *= (w[:, 22:] > 1e-3)[:, None, :, None]  # a finger's own vertices only
+    return {"v_template": verts, "f": body.faces.astype(np.uint32), "weights": w,
+            "J_regressor": reg, "kintree_table": kt,
+            "shapedirs": rng.normal(size=(v, 3, 20 if face else 16)) * 0.003,
+            "posedirs": posedirs.reshape(v, 3, (nj - 1) * 9)}
+
+
+def lbs_reference(arrays: dict[str, np.ndarray], pose: np.ndarray, betas: np.ndarray,
+                  transl: np.ndarray) -> np.ndarray:
+    """Vertices ``[V,3]`` of a body file of any joint count posed by ``pose [J*3]``: shape
+    blend shapes, pose correctives of joints 1.., forward kinematics, LBS (numpy, float64;
+    the reference the folded bodies are checked against)."""
+    from scipy.spatial.transform import Rotation
+
+    parents = arrays["kintree_table"][0].astype(np.int64)
+    j = len(parents)
+    dirs = arrays["shapedirs"][..., :len(betas)]
+    verts = arrays["v_template"] + dirs @ betas
+    joints = arrays["J_regressor"] @ verts
+    rot = Rotation.from_rotvec(pose.reshape(j, 3)).as_matrix()
+    feat = (rot[1:] - np.eye(3)).reshape(-1)
+    verts = verts + arrays["posedirs"] @ feat
+    world = np.zeros((j, 4, 4))
+    for k in range(j):
+        local = np.eye(4)
+        local[:3, :3] = rot[k]
+        local[:3, 3] = joints[k] - (joints[parents[k]] if k else 0.0)
+        world[k] = local if k == 0 else world[parents[k]] @ local
+    world[:, :3, 3] -= np.einsum("kxy,ky->kx", world[:, :3, :3], joints)
+    blend = np.einsum("vk,kxy->vxy", arrays["weights"], world)
+    return np.einsum("vxy,vy->vx", blend[:, :3, :3], verts) + blend[:, :3, 3] + transl

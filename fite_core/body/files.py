@@ -49,10 +49,89 @@ def load_body(spec: str | Path = "open") -> BodyModel:
 
 
 
+SMPLX_BETAS = 10
+"""Shape blend shapes kept from an SMPL-X file (its first ``shapedirs`` columns; the
+expression ones that follow are left out)."""
+
+
+def _file_parents(data: dict, path: str | Path) -> np.ndarray | None:
+    """The kinematic parents a body file gives (``parents`` or ``kintree_table``; root -1)."""
+    if "parents" in data:
+        parents = require_array(data, "parents", path, (None,), dtype_kind="iu")
+    elif "kintree_table" in data:
+        parents = require_array(data, "kintree_table", path, (2, None), dtype_kind="iu")[0]
+    else:
+        return None
+    parents = parents.astype(np.int64).copy()
+    parents[0] = -1
+    return np.where(parents >= len(parents), -1, parents)
+
+
+def fold_to_smpl_joints(data: dict, path: str | Path) -> dict:
+    """An SMPL-H (52 joints) or SMPL-X (55 joints) file's arrays folded into SMPL's 24.
+
+    Their first 22 joints are SMPL's. Every further joint is folded into one of SMPL's: a
+    finger joint below a wrist into that side's hand joint (22 or 23), the jaw and the eyes
+    into their ancestor (the head). Skinning weights add up; each hand joint sits at the mean
+    of the finger roots (regressor rows averaged likewise); the pose correctives of joints
+    1..21 are kept and those of the hand joints are 0; an SMPL-X file keeps its first
+    :data:`SMPLX_BETAS` shape blend shapes. Exact for any pose whose fingers, jaw and eyes are
+    at rest. ``folded_weight [V]`` records each vertex's share of weight that came from the
+    folded joints. A file of 24 joints is returned as it is.
+    """
+    parents = _file_parents(data, path)
+    if parents is None or len(parents) == NUM_JOINTS:
+        return data
+    j = len(parents)
+    if list(parents[:22]) != list(SMPL_PARENTS[:22]) or j not in (52, 55):
+        raise FiteError("kinematic tree is neither SMPL's, SMPL-H's nor SMPL-X's", path=path,
+                        field="kintree_table", expected="24, 52 or 55 joints, the first 22 "
+                                                        "as SMPL's",
+                        found=f"{j} joints, parents {list(parents[:24])}...")
+    verts = require_array(data, "v_template", path, (None, 3))
+    v = len(verts)
+    weights = require_array(data, "weights", path, (v, j)).astype(np.float64)
+    target = np.arange(NUM_JOINTS)
+    into = np.zeros(j, dtype=np.int64)
+    into[:22] = target[:22]
+    for k in range(22, j):
+        a = k
+        while a >= 22:
+            a = int(parents[a])
+        into[k] = {20: 22, 21: 23}.get(a, a)
+    fold = np.zeros((j, NUM_JOINTS))
+    fold[np.arange(j), into] = 1.0
+    roots = np.zeros((NUM_JOINTS, j))  # SMPL joint = mean of these file joints
+    roots[np.arange(22), np.arange(22)] = 1.0
+    for hand, wrist in ((22, 20), (23, 21)):
+        kids = [k for k in range(22, j) if parents[k] == wrist]
+        if not kids:
+            raise FiteError("a hand without fingers", path=path, field="kintree_table",
+                            expected=f"joints whose parent is joint {wrist}", found="none")
+        roots[hand, kids] = 1.0 / len(kids)
+    out = dict(data)
+    out.pop("kintree_table", None)
+    out["parents"] = np.array(SMPL_PARENTS)
+    out["weights"] = weights @ fold
+    out["folded_weight"] = weights[:, 22:].sum(1)
+    if "J_regressor" in data:
+        out["J_regressor"] = roots @ np.asarray(data["J_regressor"], dtype=np.float64)
+    if "joints" in data:
+        out["joints"] = roots @ require_array(data, "joints", path, (j, 3))
+    if "posedirs" in data:
+        pd = require_array(data, "posedirs", path, (v, 3, (j - 1) * 9))
+        out["posedirs"] = np.concatenate([pd[..., :21 * 9], np.zeros((v, 3, 18))], 2)
+    if "shapedirs" in data and j == 55:
+        out["shapedirs"] = np.asarray(data["shapedirs"])[..., :SMPLX_BETAS]
+    return out
+
+
 def body_from_arrays(data: dict, path: str | Path) -> BodyModel:
     """Build a :class:`BodyModel` from SMPL-style keys (``v_template``, ``f``, ``weights``,
     ``J_regressor`` or ``joints``, ``kintree_table`` or ``parents``, optional ``shapedirs``,
-    ``posedirs``), checking each field."""
+    ``posedirs``), checking each field. SMPL-H and SMPL-X files are folded into SMPL's 24
+    joints first (:func:`fold_to_smpl_joints`)."""
+    data = fold_to_smpl_joints(data, path)
     verts = require_array(data, "v_template", path, (None, 3))
     v = verts.shape[0]
     faces = require_array(data, "f", path, (None, 3), dtype_kind="iu")
@@ -70,15 +149,9 @@ def body_from_arrays(data: dict, path: str | Path) -> BodyModel:
     else:
         raise FiteError("missing key", path=path, field="J_regressor",
                         expected="'J_regressor' or 'joints'", found=f"keys {sorted(data)}")
-    if "parents" in data:
-        parents = require_array(data, "parents", path, (NUM_JOINTS,), dtype_kind="iu")
-    elif "kintree_table" in data:
-        kt = require_array(data, "kintree_table", path, (2, NUM_JOINTS), dtype_kind="iu")
-        parents = kt[0].astype(np.int64)
-        parents[0] = -1
-    else:
+    parents = _file_parents(data, path)
+    if parents is None:
         parents = np.array(SMPL_PARENTS)
-    parents = np.where(parents > NUM_JOINTS, -1, parents)
     if list(parents) != list(SMPL_PARENTS):
         raise FiteError("kinematic tree is not SMPL's", path=path, field="parents",
                         expected=str(list(SMPL_PARENTS)), found=str(list(parents)))
@@ -90,8 +163,10 @@ def body_from_arrays(data: dict, path: str | Path) -> BodyModel:
     if "joint_names" in data:
         names = tuple(str(n) for n in np.asarray(data["joint_names"]).tolist())
     name = str(np.asarray(data["name"])) if "name" in data else Path(path).stem
+    folded = require_array(data, "folded_weight", path, (v,)) if "folded_weight" in data \
+        else None
     return BodyModel(verts, faces, weights, joints, parents, names, name, space, posedirs,
-                     shape)
+                     shape, folded)
 
 
 def shape_space_from_arrays(data: dict, path: str | Path, v: int, regressor: np.ndarray | None

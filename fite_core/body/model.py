@@ -47,6 +47,9 @@ class BodyModel:
             (:class:`~fite_core.body.shape.ShapeSpace`).
         posedirs: optional pose correctives ``[V, 3, 207]`` (SMPL layout).
         shape: the shape values ``[S]`` of ``vertices`` (None: the space's default).
+        folded_weight: optional ``[V]``, each vertex's share of skinning weight that came
+            from joints folded into SMPL's 24 (an SMPL-H/SMPL-X file's fingers, jaw, eyes:
+            :func:`fite_core.body.files.fold_to_smpl_joints`); those parts move rigidly.
     """
 
     vertices: np.ndarray
@@ -59,6 +62,7 @@ class BodyModel:
     shape_space: ShapeSpace | None = None
     posedirs: np.ndarray | None = None
     shape: np.ndarray | None = None
+    folded_weight: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float32)
@@ -172,6 +176,8 @@ class BodyModel:
         }
         if self.posedirs is not None:
             arrays["posedirs"] = self.posedirs
+        if self.folded_weight is not None:
+            arrays["folded_weight"] = self.folded_weight
         space = self.shape_space
         if space is not None:
             arrays.update(shapedirs=space.dirs, J_regressor=space.regressor,

@@ -13,7 +13,9 @@ fit to a clothed scan (``fite_core.fitting``):
 3. the shape fixed, Gauss-Newton on every frame's pose and translation, in chunks.
 
 When the poses are known (``pose=``) only the shape and the translations are fitted, the
-same way.
+same way. Vertices that a folded body (an SMPL-H/SMPL-X file in SMPL's 24 joints) cannot bend,
+those skinned mostly to its fingers, jaw and eyes (``BodyModel.folded_weight`` above a half),
+are left out of the fit and of its residual.
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ class VertexFit:
         shape: ``[S]`` shape values (empty for a body without a shape space).
         pose: ``[F, 72]`` axis-angle poses; transl: ``[F, 3]``.
         joints: ``[F, 24, 3]`` posed joints (translation included).
-        residual: ``[F]`` mean vertex distance to the given vertices, metres.
+        residual: ``[F]`` mean vertex distance to the given vertices, metres (over the
+            vertices the fit matches).
     """
 
     body: BodyModel
@@ -67,10 +70,17 @@ class _Poser:
         self.space = body.shape_space
         self.v0, self.j0, self.weights = t64(body.vertices), t64(body.joints), t64(body.weights)
         self.posedirs = None if body.posedirs is None else t64(body.posedirs)
+        # 1 for the vertices the fit matches, 0 for the rigid parts of a folded body
+        self.used = torch.ones(len(self.v0), dtype=torch.float64) \
+            if body.folded_weight is None else t64(body.folded_weight <= 0.5)
         if self.space is not None:
             self.off0 = t64(self.space.offsets(body.shape_values))
             self.reg = t64(self.space.regressor)
             self.lo, self.hi = t64(self.space.bounds[:, 0]), t64(self.space.bounds[:, 1])
+
+    def mask(self, x: torch.Tensor) -> torch.Tensor:
+        """``x [B, V, ...]`` with the rows of the vertices the fit leaves out zeroed."""
+        return x * self.used.reshape(1, -1, *([1] * (x.ndim - 2)))
 
     def clamp(self, shape: torch.Tensor) -> torch.Tensor:
         """``shape [S]`` within the shape space's bounds."""
@@ -111,11 +121,12 @@ def _kabsch(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 def initial_pose(rest: np.ndarray, weights: np.ndarray, parents: np.ndarray,
-                 target: np.ndarray) -> np.ndarray:
+                 target: np.ndarray, used: np.ndarray | None = None) -> np.ndarray:
     """A starting pose ``[72]`` that takes the rest vertices ``rest [V, 3]`` close to
-    ``target [V, 3]``: each joint's world rotation from the vertices it dominates (the
-    parent's where fewer than 4), relative to its parent's."""
-    dominant = weights.argmax(1)
+    ``target [V, 3]``: each joint's world rotation from the vertices it dominates among the
+    ``used [V]`` ones (the parent's where fewer than 4), relative to its parent's."""
+    dominant = np.where(np.ones(len(rest), bool) if used is None else used,
+                        weights.argmax(1), -1)
     world = np.zeros((24, 3, 3))
     local = np.zeros((24, 3, 3))
     for k in range(24):
@@ -151,7 +162,7 @@ def _shape_jacobian(poser: _Poser, shape: torch.Tensor, pose: torch.Tensor,
     for i in range(shape.numel()):
         with fwd.dual_level():
             dual = fwd.make_dual(shape, torch.eye(shape.numel(), dtype=shape.dtype)[i])
-            out = fwd.unpack_dual(poser.posed(dual, pose, transl)[0]).tangent
+            out = poser.mask(fwd.unpack_dual(poser.posed(dual, pose, transl)[0]).tangent)
         cols.append(out.reshape(pose.shape[0], -1))
     return torch.stack(cols, -1)
 
@@ -183,7 +194,7 @@ def _gauss_newton(poser: _Poser, shape: torch.Tensor, pose: torch.Tensor,
         eye = torch.eye(k, dtype=torch.float64)
 
         def cost(s: torch.Tensor, p: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-            c = ((poser.posed(s, p, t)[0] - target) ** 2).sum((1, 2))
+            c = (poser.mask(poser.posed(s, p, t)[0] - target) ** 2).sum((1, 2))
             return c.sum(0, keepdim=True) if fit_shape else c
 
         current = cost(shape, pose, transl)
@@ -207,8 +218,8 @@ def _gauss_newton(poser: _Poser, shape: torch.Tensor, pose: torch.Tensor,
             jac[:, :, :, 24] = eye3
             if not fit_pose:  # no derivative, so no step: the damping keeps it solvable
                 jac[:, :, :, :24] = 0.0
-            jac = jac.reshape(b, v * 3, 75)
-            res = (posed - target).reshape(b, v * 3, 1)
+            jac = poser.mask(jac).reshape(b, v * 3, 75)
+            res = poser.mask(posed - target).reshape(b, v * 3, 1)
             jtj, jtr = jac.transpose(1, 2) @ jac, jac.transpose(1, 2) @ res
             if fit_shape:
                 js = _shape_jacobian(poser, shape, pose, transl)
@@ -290,12 +301,15 @@ def fit_body_to_vertices(body: BodyModel, vertices: np.ndarray, pose: np.ndarray
             if known:
                 p = torch.as_tensor(pose[idx])
             else:
+                used = poser.used.numpy() > 0
                 p = torch.as_tensor(np.stack([initial_pose(rest.numpy(), body.weights,
                                                            body.parents,
-                                                           target_np[i].astype(np.float64))
+                                                           target_np[i].astype(np.float64),
+                                                           used)
                                               for i in idx]))
             posed, _ = poser.posed(shape, p, torch.zeros(len(idx), 3, dtype=torch.float64))
-            t = (target(idx) - posed).mean(1)  # exact for a known pose
+            # the mean offset of the vertices fitted: exact for a known pose
+            t = (poser.mask(target(idx) - posed).sum(1) / poser.used.sum())
         if not known:
             p, t, _ = _gauss_newton(poser, shape, p, t, target(idx), steps)
         return p, t
@@ -315,7 +329,8 @@ def fit_body_to_vertices(body: BodyModel, vertices: np.ndarray, pose: np.ndarray
         poses.append(p.numpy())
         transls.append(t.numpy())
         joints.append(j.numpy())
-        residual.append((posed - target(idx)).norm(dim=-1).mean(-1).numpy())
+        dist = (posed - target(idx)).norm(dim=-1)
+        residual.append(((dist * poser.used).sum(-1) / poser.used.sum()).numpy())
         if tick is not None:
             tick(int(idx[-1]) + 1)
     shaped = body.shaped(shape.numpy()) if shape.numel() else body

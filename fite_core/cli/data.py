@@ -67,11 +67,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                                        "--from pop: the new subject's name, default the "
                                        "folder's)")
     imp.add_argument("--body", default="open",
-                     help="open, an SMPL .pkl/.npz, or (--from fite) a folder of them picked "
-                          "by gender")
+                     help="open, an SMPL or SMPL-X .pkl/.npz (SMPL-X and SMPL-H are read in "
+                          "SMPL's 24 joints), or (--from fite) a folder of them picked by "
+                          "gender")
     imp.add_argument("--params", type=Path,
                      help="--from pop: folder of per-frame SCAN_NAME.npz with pose [72] (or "
-                          "global_orient + body_pose); default: poses fitted to body_verts")
+                          "global_orient + body_pose [69] SMPL / [63] SMPL-X); default: poses "
+                          "fitted to body_verts")
     imp.add_argument("--out", required=True, type=Path, help="the new subject folder")
     imp.add_argument("--split-like", default="official", choices=("official", "paper"),
                      help="official: the layout's train/test; paper: train on every second "

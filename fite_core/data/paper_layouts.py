@@ -303,10 +303,11 @@ class PopImportConfig:
     """One ``fite data import --from pop`` (saved as ``import.toml`` in the subject).
 
     ``root``: ``ROOT/packed/OUTFIT`` with ``{train,test,val}/*.npz`` packed frames.
-    ``body``: ``open`` or an SMPL ``.pkl``/``.npz`` (the body whose mesh ``body_verts`` is).
-    ``params``: optional folder of per-frame body parameters, ``<scan_name>.npz`` (or the
-    packed file's stem) anywhere below it, with ``pose [72]`` or ``global_orient [3]`` +
-    ``body_pose [69]``; without it the poses are fitted to ``body_verts``. ``name``: the
+    ``body``: ``open`` or an SMPL / SMPL-X ``.pkl``/``.npz`` (the body whose mesh
+    ``body_verts`` is; SMPL-X is read in SMPL's 24 joints). ``params``: optional folder of
+    per-frame body parameters, ``<scan_name>.npz`` (or the packed file's stem) anywhere
+    below it, with ``pose [72]`` or ``global_orient [3]`` + ``body_pose [69]`` (SMPL) or
+    ``[63]`` (SMPL-X); without it the poses are fitted to ``body_verts``. ``name``: the
     subject's name (default: the outfit folder's). ``depth``: the Poisson octree depth.
     """
 
@@ -340,7 +341,7 @@ def read_packed_frame(path: Path, num_vertices: int, num_points: int | None = No
                         found=f"keys {sorted(data)}")
     verts = require_array(data, "body_verts", path, (None, 3))
     if len(verts) != num_vertices:
-        smplx = " (an SMPL-X body, which this project does not model)" \
+        smplx = " (an SMPL-X body: pass its model file with --body)" \
             if len(verts) == 10475 else ""
         raise FiteError("the body vertices are not of the body model", path=path,
                         field="body_verts", expected=f"[{num_vertices}, 3]",
@@ -383,13 +384,15 @@ def _read_params(folder: Path, index: dict[str, list[Path]], keys: list[str], sp
             data = load_npz(path)
             if "pose" in data:
                 return require_array(data, "pose", path, (72,)).astype(np.float64)
-            if "body_pose" in data and np.asarray(data["body_pose"]).size == 63:
-                raise FiteError("SMPL-X parameters: this project models SMPL's 24 joints",
-                                path=path, field="body_pose", expected="[69] (SMPL)",
-                                found="[63] (SMPL-X)")
             root = require_array(data, "global_orient", path, (3,))
-            body = require_array(data, "body_pose", path, (69,))
-            return np.concatenate([root, body]).astype(np.float64)
+            body = require_array(data, "body_pose", path, (None,)).reshape(-1)
+            if body.size not in (63, 69):
+                raise FiteError("wrong shape", path=path, field="body_pose",
+                                expected="[69] (SMPL) or [63] (SMPL-X)",
+                                found=str(list(np.shape(data["body_pose"]))))
+            # SMPL-X's 21 body joints are SMPL's first 21; its hands are SMPL's joints 22/23
+            # at rest (the folded body, fite_core.body.files.fold_to_smpl_joints)
+            return np.concatenate([root, body, np.zeros(69 - body.size)]).astype(np.float64)
     raise FiteError("no parameters for the frame", path=folder, field="--params",
                     expected=" or ".join(dict.fromkeys(f"{k}.npz" for k in keys)),
                     found="none")

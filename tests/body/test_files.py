@@ -223,7 +223,7 @@ def test_reconstructor_limited_to_stand_ins(tmp_path):
 
 
 @pytest.mark.parametrize("case", ["truncated", "text", "list", "missing", "shape", "nan",
-                                  "smplh_tree", "chumpy_expr", "sparse_bad"])
+                                  "bad_tree", "chumpy_expr", "sparse_bad"])
 def test_bad_pickles(tmp_path, case, monkeypatch):
     arrays = smpl_arrays()
     path = tmp_path / "SMPL_NEUTRAL.pkl"
@@ -233,7 +233,7 @@ def test_bad_pickles(tmp_path, case, monkeypatch):
              "missing": ("missing key", "weights", "keys ["),
              "shape": ("wrong shape", "weights", "[40, 23]"),
              "nan": ("non-finite", "v_template", "3 NaN/inf"),
-             "smplh_tree": ("wrong shape", "kintree_table", "[2, 52]"),
+             "bad_tree": ("neither SMPL's", "kintree_table", "52 joints"),
              "chumpy_expr": ("chumpy object is not a plain array", "shapedirs", "'a', 'b'"),
              "sparse_bad": ("sparse index out of range", "J_regressor", "rows 0..99")}
     if case == "truncated":
@@ -250,7 +250,7 @@ def test_bad_pickles(tmp_path, case, monkeypatch):
             arrays["weights"] = arrays["weights"][:, :23]
         elif case == "nan":
             arrays["v_template"][[1, 2, 5], 0] = np.nan
-        elif case == "smplh_tree":
+        elif case == "bad_tree":
             arrays["kintree_table"] = np.zeros((2, 52), np.int64)
         elif case == "sparse_bad":
             m = arrays["J_regressor"]

@@ -20,7 +20,15 @@ from fite_core.data.paper_layouts import (
 from fite_core.data.subject import load_frame_arrays, open_subject
 from fite_core.errors import FiteError
 from fite_core.geometry.ply import write_ply
-from tests.helpers import cli_error, cli_json, write_posed_subject
+from tests.helpers import (
+    cli_error,
+    cli_json,
+    lbs_reference,
+    posed_frames,
+    smplx_arrays,
+    write_posed_subject,
+    write_subject,
+)
 
 NAME = "rp_synth_posed_001"
 SHAPE = {"height": 0.7, "weight": 0.35, "muscle": 0.6}
@@ -296,10 +304,10 @@ def test_bad_packed_frames_are_refused_naming_file_and_field(packed, tmp_path):
     assert "--params" in msg and missing.name in msg
     other = sorted(params.glob("*/*.npz"))[0]
     other.unlink()
-    np.savez(missing, global_orient=np.zeros(3), body_pose=np.zeros(63))
-    np.savez(other, global_orient=np.zeros(3), body_pose=np.zeros(63))
+    np.savez(missing, global_orient=np.zeros(3), body_pose=np.zeros(60))
+    np.savez(other, global_orient=np.zeros(3), body_pose=np.zeros(60))
     msg = _pop_refused(root, tmp_path / "e", params=str(params))
-    assert "SMPL-X" in msg and "body_pose" in msg
+    assert "body_pose" in msg and "[63] (SMPL-X)" in msg and "[60]" in msg
 
     # body vertices of a very different person: the fit cannot match them
     root = _packed_copy(packed, tmp_path / "f")
@@ -333,3 +341,49 @@ def test_pop_paper_split_and_val_frames_kept(packed, tmp_path, capsys):
     msg = cli_error(capsys, ["data", "import", str(root), "--from", "pop", "--copy",
                              "--out", str(tmp_path / "x")])
     assert "--copy" in msg
+
+
+def test_pop_packed_with_an_smplx_body(open_body, tmp_path, capsys):
+    """ReSynth's case: SMPL-X body vertices (fingers curled, which SMPL's 24 joints cannot
+    follow) and SMPL-X parameters (``body_pose [63]``), read with ``--body SMPLX_FILE``."""
+    from fite_core.body.files import SMPLX_BETAS, load_body
+    from fite_core.body.lbs import pose_body
+
+    arrays = smplx_arrays(open_body)
+    model = tmp_path / "SMPLX_NEUTRAL.npz"
+    np.savez(model, **arrays)
+    betas = np.linspace(-1.0, 1.0, SMPLX_BETAS)
+    body = load_body(model).shaped(betas)
+    rng = np.random.default_rng(3)
+    poses = np.zeros((4, 72), np.float32)
+    poses[:, 3:66] = rng.normal(0, 0.3, (4, 63))  # SMPL-X's 21 body joints
+    transl = rng.normal(0, 0.05, (4, 3)).astype(np.float32)
+    frames = posed_frames(body, poses, transl, points=3000)
+    subject = write_subject(tmp_path / "synthetic", {"train": frames[:3], "test": frames[3:]},
+                            body=body)
+    packed, params = tmp_path / "packed" / "outfit", tmp_path / "params"
+    write_pop_packed(subject, packed)
+    curled = np.zeros(99)
+    curled[9:] = 0.4  # every finger joint bent, jaw and eyes at rest
+    for i, path in enumerate(sorted(packed.rglob("*.npz"), key=lambda p: p.stem)):
+        full = np.concatenate([poses[i, :66], curled])
+        _rewrite(path, body_verts=lbs_reference(arrays, full, betas, transl[i])
+                 .astype(np.float32))
+        (params / path.parent.name).mkdir(parents=True, exist_ok=True)
+        np.savez(params / path.parent.name / path.name, global_orient=poses[i, :3],
+                 body_pose=poses[i, 3:66], transl=transl[i], betas=betas)
+    for extra in (["--params", str(params)], []):
+        out = tmp_path / f"imported{len(extra)}"
+        rep = cli_json(capsys, ["data", "import", str(packed), "--from", "pop", "--body",
+                                str(model), *extra, "--out", str(out), "--quiet", "--json"])
+        assert rep["body_residual_mm"] < 1.0 and rep["frames"]["train"] == 3
+        sub = open_subject(out)
+        got = sub.load_body()
+        np.testing.assert_allclose(got.shape_values, betas, atol=0.02)
+        for i, path in enumerate(sub.frame_paths("train") + sub.frame_paths("test")):
+            frame = sub.load_frame(path)
+            if extra:
+                np.testing.assert_allclose(frame.pose, poses[i], atol=1e-6)
+            want = pose_body(body, poses[i:i + 1], transl[i:i + 1]).joints.numpy()[0, :22]
+            have = pose_body(got, frame.pose[None], frame.transl[None]).joints.numpy()[0, :22]
+            assert np.linalg.norm(want - have, axis=-1).max() < 0.005
