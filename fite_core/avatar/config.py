@@ -24,6 +24,7 @@ class AvatarConfig:
     training over which both learning rates fall (half cosine) to 5 % (0 = constant, the
     paper's). ``mesh_knn``: neighbours whose features a mesh vertex takes;
     ``mesh_smooth``: smoothing passes over the mesh output's displacements from plain LBS.
+    ``lambda_smooth``: weight of the offset smoothness term (not the paper's; 0 there).
     ``precision``: ``fp32``, ``bf16`` or ``auto`` (bf16 where the CPU or GPU has it
     natively): the U-Nets and the decoder train in it under autocast; posing, the losses
     and the optimiser stay float32 (:func:`fite_core.device.resolve_precision`).
@@ -49,6 +50,7 @@ class AvatarConfig:
     lambda_c_reg: float = 4e2
     lambda_r_reg: float = 2e3
     lambda_g_reg: float = 1.0
+    lambda_smooth: float = 0.0
     feature_init_std: float = 0.01
     checkpoint_every: int = 200
     log_every: int = 10

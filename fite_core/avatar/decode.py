@@ -55,6 +55,18 @@ class SubjectState:
         self.canonical_pose = torch.as_tensor(
             np.asarray(template.canonical_pose, dtype=np.float32), device=device)
         self.parents = np.asarray(template.parents, dtype=np.int64)
+        self._neighbours: torch.Tensor | None = None
+
+    @property
+    def neighbours(self) -> torch.Tensor:
+        """The model points' neighbours for the offset smoothness term ``[N,K]``
+        (:func:`~fite_core.avatar.losses.same_side_neighbours`), found once."""
+        if self._neighbours is None:
+            from fite_core.avatar.losses import same_side_neighbours
+
+            idx = same_side_neighbours(self.points_np, self.normals.cpu().numpy())
+            self._neighbours = torch.as_tensor(idx, device=self.device)
+        return self._neighbours
 
     @property
     def num_points(self) -> int:

@@ -106,7 +106,9 @@ class StepModel(torch.nn.Module):
         tr = self.trainer[0]
         out = decode_points(self.nets, tr.states[s], self.features[s], poses, transl,
                             dtype=tr.dtype)
-        return batch_loss(tr.config, out, self.features[s], gt, gt_n, lam_n, frame_weight)
+        return batch_loss(tr.config, out, self.features[s], gt, gt_n, lam_n, frame_weight,
+                          neighbours=tr.states[s].neighbours if tr.config.lambda_smooth > 0
+                          else None)
 
 
 class Trainer:

@@ -143,6 +143,26 @@ def mesh_point_metrics(vertices: np.ndarray, faces: np.ndarray, gt_points: np.nd
     return point_metrics(pts, face_normals(vertices, faces)[fidx], gt_points, gt_normals)
 
 
+def flipped_area_fraction(vertices: np.ndarray, reference: np.ndarray, faces: np.ndarray
+                          ) -> float:
+    """The share of a mesh's area whose faces are turned over against the same faces of a
+    reference pose of the mesh: ``vertices``, ``reference [V,3]`` (e.g. stage two's mesh
+    output and the same mesh posed by plain LBS), ``faces [F,3]``. A fold that the offsets
+    put into a surface shows here; 0 for a mesh that only bends smoothly."""
+    v = _points(vertices, "vertices").astype(np.float64)
+    r = _points(reference, "reference").astype(np.float64)
+    if v.shape != r.shape:
+        raise FiteError("meshes differ", field="reference", expected=str(list(v.shape)),
+                        found=str(list(r.shape)))
+    cross = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    ref = face_normals(r, faces)
+    area = np.linalg.norm(cross, axis=1)
+    total = float(area.sum())
+    if total <= 0:
+        return 0.0
+    return float(area[(cross * ref).sum(1) < 0].sum() / total)
+
+
 PAPER_SAMPLES = 200_000
 """Surface samples per Poisson mesh in the paper's protocol."""
 PAPER_POISSON_DEPTH = POISSON_DEPTH

@@ -14,6 +14,7 @@ def test_avatar_eval_scores_points_and_mesh(tiny_avatar, capsys):
                             str(tiny_avatar.subject), "--json"])
     assert rep["frames"] == 2 and rep["fite"]["d_cham"] > 0 and 0 <= rep["fite"]["s_cos"] <= 1
     assert rep["mesh"]["d_cham"] > 0 and 0 <= rep["mesh"]["s_cos"] <= 1
+    assert 0 <= rep["mesh_flipped"] <= 1
 
 
 def test_avatar_train_refuses_zero_steps(tiny_avatar, tmp_path, capsys):

@@ -9,7 +9,13 @@ import torch
 import trimesh
 
 from fite_core.errors import FiteError
-from fite_core.eval.metrics import mesh_metrics, mesh_point_metrics, point_metrics, uniformity_cv
+from fite_core.eval.metrics import (
+    flipped_area_fraction,
+    mesh_metrics,
+    mesh_point_metrics,
+    point_metrics,
+    uniformity_cv,
+)
 from tests.helpers import plane_grid
 
 
@@ -135,3 +141,25 @@ def test_paper_protocol_on_spheres():
     bigger = paper_metrics(p * 1.1, p, q, q, samples=20000)
     expected = (0.1 / same["diag"]) ** 2
     assert 0.7 * expected < bigger["d_cham"] < 1.3 * expected
+
+
+def test_flipped_area_fraction_counts_turned_over_faces_by_area():
+    """A plane bent smoothly has no flipped area; one face pushed through its neighbours
+    turns over, and counts by its own area; a mismatched reference is refused."""
+    verts, faces = plane_grid(6)
+    bent = verts.copy()
+    bent[:, 2] = 0.3 * np.sin(bent[:, 0] * 3)
+    assert flipped_area_fraction(bent, verts, faces) == 0.0
+    folded = verts.copy()
+    f0 = faces[0]
+    folded[f0[0]], folded[f0[1]] = verts[f0[1]], verts[f0[0]]  # the triangle's winding turns
+    from fite_core.geometry.mesh import face_normals
+
+    area = np.linalg.norm(np.cross(folded[faces][:, 1] - folded[faces][:, 0],
+                                   folded[faces][:, 2] - folded[faces][:, 0]), axis=1)
+    turned = (face_normals(folded, faces) @ np.array([0, 0, 1.0])) < 0
+    assert turned.any()
+    want = area[turned].sum() / area.sum()
+    assert flipped_area_fraction(folded, verts, faces) == pytest.approx(want)
+    with pytest.raises(FiteError, match="meshes differ"):
+        flipped_area_fraction(verts[:-1], verts, faces)
