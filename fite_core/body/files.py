@@ -91,9 +91,7 @@ def fold_to_smpl_joints(data: dict, path: str | Path) -> dict:
     verts = require_array(data, "v_template", path, (None, 3))
     v = len(verts)
     weights = require_array(data, "weights", path, (v, j)).astype(np.float64)
-    target = np.arange(NUM_JOINTS)
-    into = np.zeros(j, dtype=np.int64)
-    into[:22] = target[:22]
+    into = np.arange(j)  # the SMPL joint each file joint folds into
     for k in range(22, j):
         a = k
         while a >= 22:
