@@ -225,3 +225,17 @@ def winding_numbers(v: np.ndarray, f: np.ndarray, queries: np.ndarray) -> np.nda
 
     return np.asarray(igl.fast_winding_number(
         np.ascontiguousarray(v, dtype=np.float64), np.ascontiguousarray(f, dtype=np.int64), q))
+
+
+def signed_distance(v: np.ndarray, f: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """Signed distance ``[M]`` (float64, positive outside) of ``queries [M,3]`` to the closed
+    mesh ``(v [V,3], f [F,3])``, signed by the fast winding number (libigl)."""
+    q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+    if len(q) == 0:
+        return np.zeros(0, dtype=np.float64)
+    import igl
+
+    s, _, _, _ = igl.signed_distance(
+        q, np.ascontiguousarray(v, dtype=np.float64), np.ascontiguousarray(f, dtype=np.int64),
+        igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
+    return np.asarray(s, dtype=np.float64)

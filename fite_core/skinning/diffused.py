@@ -40,6 +40,7 @@ from fite_core.fileio import (
     toml_text,
     write_text_atomic,
 )
+from fite_core.geometry.mesh import signed_distance
 from fite_core.skinning.deformer import flatten_points, refuse_other_body
 from fite_core.skinning.nearest import NearestPointField
 from fite_core.skinning.solver import GridSpec, solve_field, surface_gradients, total_iterations
@@ -452,17 +453,6 @@ def probe_lines(body: BodyModel, spacing: float = 1e-3) -> list[np.ndarray]:
 
 
 
-def _outside_distance(body: BodyModel, canon: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Signed distance of ``pts [M,3]`` to the canonical body (positive outside)."""
-    import igl
-
-    s, _, _, _ = igl.signed_distance(
-        pts.astype(np.float64), canon.astype(np.float64), body.faces.astype(np.int64),
-        igl.SignedDistanceType.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
-    return np.asarray(s)
-
-
-
 def max_jump(field: SkinningField | NearestPointField, lines: Sequence[np.ndarray],
              masks: Sequence[np.ndarray]) -> float:
     """Largest change of any channel between consecutive line samples both in the mask."""
@@ -494,7 +484,7 @@ def check_field(field: SkinningField, body: BodyModel, band: tuple[float, float]
     w_surf = field.query(torch.from_numpy(canon)).detach().cpu()
     surface_l1 = float((w_surf - torch.from_numpy(body.weights)).abs().sum(1).mean())
     lines = probe_lines(body)
-    dist = _outside_distance(body, canon, np.concatenate(lines, 0))
+    dist = signed_distance(canon, body.faces, np.concatenate(lines, 0))
     masks, k = [], 0
     for line in lines:
         d = dist[k:k + len(line)]

@@ -32,7 +32,9 @@ class ExtractConfig:
     ``high_res`` (where the points are sampled) final resolutions, each ``coarse_res`` times a
     power of two; ``margin`` metres of box around the canonical body; ``n_points`` points
     farthest-point sampled (``fps_method`` ``blocked`` or ``exact``) from ``oversample`` x as
-    many random surface candidates; ``cond_mode`` one of :data:`COND_MODES`.
+    many random surface candidates; ``cond_mode`` one of :data:`COND_MODES`. ``body_ends``:
+    the template encloses the canonical body's hands and feet (the occupancy's union with
+    the body's there), which a small network on a coarse grid erodes.
     """
 
     coarse_res: int = 32
@@ -43,6 +45,7 @@ class ExtractConfig:
     oversample: int = 4
     cond_mode: str = "mean"
     fps_method: str = "blocked"
+    body_ends: bool = True
 
 
 def _default_network() -> NetworkConfig:

@@ -124,6 +124,49 @@ def _dilate(mask: np.ndarray) -> np.ndarray:
 
 
 
+LIMB_END_GROUPS: tuple[tuple[int, ...], ...] = ((20, 22), (21, 23), (7, 10), (8, 11))
+"""The body's limb ends, by the joints that dominate their vertices: each wrist with its
+hand, each ankle with its foot."""
+
+LIMB_END_REACH = 0.03
+"""How far from a limb end's body vertices (metres) the body joins the occupancy."""
+
+
+def add_body_ends(grid: GridLevel, canon: np.ndarray, faces: np.ndarray, weights: np.ndarray
+                  ) -> int:
+    """Join the body's limb ends to a grid of occupancy logits, in place: within
+    :data:`LIMB_END_REACH` of the vertices of each :data:`LIMB_END_GROUPS` group, the value
+    becomes the larger of its own and the body's ``-signed distance / cell`` (so a clothed
+    surface that reaches past the body keeps its shape, and an eroded one reaches the
+    body's). ``canon [V,3]``, ``faces [F,3]``: the canonical body; ``weights [V,24]``.
+    Returns the number of grid points changed."""
+    from scipy.spatial import cKDTree
+
+    from fite_core.geometry.mesh import signed_distance
+
+    dominant = weights.argmax(1)
+    size = np.array(grid.values.shape)
+    changed = 0
+    for group in LIMB_END_GROUPS:
+        ends = canon[np.isin(dominant, group)]
+        if not len(ends):
+            continue
+        lo = np.maximum(np.floor((ends.min(0) - LIMB_END_REACH - grid.bmin) / grid.cell), 0)
+        hi = np.minimum(np.ceil((ends.max(0) + LIMB_END_REACH - grid.bmin) / grid.cell) + 1,
+                        size)
+        axes = [np.arange(a, b, dtype=np.int64) for a, b in zip(lo.astype(int), hi.astype(int),
+                                                                 strict=True)]
+        idx = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        pts = grid.bmin + idx * grid.cell
+        near = cKDTree(ends).query(pts, distance_upper_bound=LIMB_END_REACH)[0] < np.inf
+        idx, pts = idx[near], pts[near]
+        body = -signed_distance(canon, faces, pts) / grid.cell
+        cur = grid.values[idx[:, 0], idx[:, 1], idx[:, 2]]
+        grid.values[idx[:, 0], idx[:, 1], idx[:, 2]] = np.maximum(cur, body)
+        changed += int((body > cur).sum())
+    return changed
+
+
 def grid_mesh(grid: GridLevel, level: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Marching cubes (scikit-image) of a grid at ``level``, padded with an outside layer so
     the surface is closed; faces oriented outward (positive volume).
@@ -214,6 +257,9 @@ def extract_template(net: OccupancyNetwork, field: WeightField, body: BodyModel,
                              "grid_s": t_grid, "cond_mode": cfg.cond_mode}
     meshes = {}
     for name, lv in (("low", low_lv), ("high", high_lv)):
+        if cfg.body_ends:
+            stats[f"{name}_body_end_points"] = add_body_ends(grids[lv], canon, body.faces,
+                                                             body.weights)
         v, f = grid_mesh(grids[lv])
         ncomp, _ = mesh_components(f, len(v))
         v, f = largest_components(v, f)

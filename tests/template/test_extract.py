@@ -40,3 +40,29 @@ def test_extraction_condition_modes():
     assert can.abs().max() > 0  # the legs are opened
     with pytest.raises(FiteError, match="condition"):
         extraction_condition("median", poses)
+
+
+def test_body_ends_join_an_eroded_occupancy_and_keep_a_larger_one(open_body):
+    """Around the left hand, an empty occupancy gets the body's hand (its surface within a
+    few mm of the body's, as far out as the body's); an occupancy that already reaches past
+    the hand keeps its own values."""
+    from fite_core.body.lbs import body_in_canonical_pose
+    from fite_core.geometry.mesh import signed_distance
+    from fite_core.template.extract import GridLevel, add_body_ends
+
+    canon = body_in_canonical_pose(open_body)
+    hand = canon[np.isin(open_body.weights.argmax(1), (20, 22))]
+    bmin = np.array([hand[:, 0].min() - 0.05, hand[:, 1].mean() - 0.15,
+                     hand[:, 2].mean() - 0.15])
+    cell = 0.005
+    empty = GridLevel(np.full((61, 61, 61), -1.0), bmin, cell, 0)
+    assert add_body_ends(empty, canon, open_body.faces, open_body.weights) > 0
+    v, f = grid_mesh(empty)
+    d = signed_distance(canon, open_body.faces, v)
+    # on the body's surface, but where the joined region ends (up the forearm), closed
+    # inside the body
+    assert d.max() < 2 * cell and (np.abs(d) < 2 * cell).mean() > 0.8
+    assert abs(v[:, 0].max() - hand[:, 0].max()) < cell
+    full = GridLevel(np.full((61, 61, 61), 50.0), bmin, cell, 0)
+    add_body_ends(full, canon, open_body.faces, open_body.weights)
+    assert (full.values == 50.0).all()
