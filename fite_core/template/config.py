@@ -135,11 +135,13 @@ PROFILES: dict[str, dict[str, Any]] = {
     # Full run, 96 frames x 4 draws (prep 111 s), 4000 its: IoU 0.828, d_cham ratio 0.51 (48
     # test frames); with grid_smooth 1.0 (5.3 min): IoU 0.834, ratio 0.37, no hem floaters,
     # but the hands come out ~10 cm short. Extraction condition: canonical 0.51, zero 0.60.
+    # The body's hands and feet joined at extraction (body_ends) and a 256^3 template mesh
+    # bring the hands from 6-11 cm short to 3 mm (docs/results.md, "Stage one").
     "cpu": dict(network=dict(width=64, depth=4, skip_layer=2, grid_res=32, grid_levels=2,
                              grid_channels=8),
                 lr=3e-3, lr_decay_start=0.4, lr_final=0.05, max_train_frames=96, pool_draws=4,
                 points_per_frame=2000, steps=4000, checkpoint_every=250, eval_every=1000,
-                eval_points=1000, threads=1, extract=dict(cond_mode="canonical"),
+                eval_points=1000, threads=1, extract=dict(cond_mode="canonical", low_res=256),
                 grid_smooth=1.0),
     # tests: a few seconds
     "tiny": dict(network=dict(width=32, depth=4, skip_layer=2), samples=dict(n_surface=200,

@@ -160,7 +160,7 @@ def add_body_ends(grid: GridLevel, canon: np.ndarray, faces: np.ndarray, weights
         pts = grid.bmin + idx * grid.cell
         near = cKDTree(ends).query(pts, distance_upper_bound=LIMB_END_REACH)[0] < np.inf
         idx, pts = idx[near], pts[near]
-        body = -signed_distance(canon, faces, pts) / grid.cell
+        body = (-signed_distance(canon, faces, pts) / grid.cell).astype(grid.values.dtype)
         cur = grid.values[idx[:, 0], idx[:, 1], idx[:, 2]]
         grid.values[idx[:, 0], idx[:, 1], idx[:, 2]] = np.maximum(cur, body)
         changed += int((body > cur).sum())
