@@ -3,6 +3,8 @@ matmuls of inference run (float32, or bfloat16 where the hardware has it)."""
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -65,3 +67,16 @@ def resolve_precision(precision: str | torch.dtype | None, device: torch.device
 def precision_name(dtype: torch.dtype) -> str:
     """``"bf16"`` or ``"fp32"``."""
     return "bf16" if dtype == torch.bfloat16 else "fp32"
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """torch's intra-op thread count set to ``threads`` (0: left as it is) inside the block
+    and restored after it, so a command run in-process does not slow the next one."""
+    before = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -29,6 +29,12 @@ SMPL_PARENTS: tuple[int, ...] = (
 
 NUM_JOINTS = 24
 
+LIMB_ENDS: dict[str, tuple[int, int]] = {
+    "L_hand": (20, 22), "R_hand": (21, 23), "L_foot": (7, 10), "R_foot": (8, 11),
+}
+"""The hands and feet, each by the two joints that dominate its vertices: the bone that ends
+there (a wrist and its hand joint, an ankle and its foot joint)."""
+
 
 
 @dataclasses.dataclass

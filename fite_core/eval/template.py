@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from fite_core.body.lbs import canonical_to_posed_transforms, pose_points
-from fite_core.body.model import BodyModel
+from fite_core.body.model import LIMB_ENDS, BodyModel
 from fite_core.data.subject import select_frames
 from fite_core.errors import FiteError
 from fite_core.template.package import ClothedTemplate
@@ -30,16 +30,15 @@ def pose_canonical_points(body: BodyModel, points: np.ndarray, normals: np.ndarr
     return out[0].numpy(), n[0].numpy()
 
 
-LIMB_ENDS: dict[str, tuple[int, int, tuple[int, ...]]] = {
-    "L_hand": (20, 22, (20, 22)), "R_hand": (21, 23, (21, 23)),
-    "L_foot": (7, 10, (7, 10)), "R_foot": (8, 11, (8, 11)), "head": (12, 15, (15,)),
+REACHES: dict[str, tuple[int, int, tuple[int, ...]]] = {
+    **{name: (a, b, (a, b)) for name, (a, b) in LIMB_ENDS.items()}, "head": (12, 15, (15,)),
 }
-"""Limb ends: ``name -> (bone start joint, end joint, the joints whose body vertices make
-the limb end)``."""
+"""The limb ends measured: ``name -> (bone start joint, end joint, the joints whose body
+vertices make the limb end)``: the hands and feet, and the head."""
 
 def limb_end_errors(body: BodyModel, pose: np.ndarray, transl: np.ndarray,
                     points: np.ndarray, scan: np.ndarray) -> dict[str, float]:
-    """How much farther (metres; negative: shorter) each limb of :data:`LIMB_ENDS` reaches in
+    """How much farther (metres; negative: shorter) each limb end of :data:`REACHES` reaches in
     the posed template's mesh vertices ``points [N,3]`` than in the scan mesh's vertices
     ``scan [M,3]``, for one frame of ``body`` in ``pose [72]``, ``transl [3]`` (mesh
     vertices: dense where a limb ends, unlike a sampled point set).
@@ -57,7 +56,7 @@ def limb_end_errors(body: BodyModel, pose: np.ndarray, transl: np.ndarray,
     tree = cKDTree(verts)
     owner = {"template": dominant[tree.query(points)[1]], "scan": dominant[tree.query(scan)[1]]}
     out = {}
-    for name, (start, end, members) in LIMB_ENDS.items():
+    for name, (start, end, members) in REACHES.items():
         axis = joints[end] - joints[start]
         axis = axis / max(float(np.linalg.norm(axis)), 1e-9)
         reach = {}
@@ -109,4 +108,4 @@ def evaluate_template(tpl: ClothedTemplate, subject: Any, split: str = "test",
             "d_cham_template_x1e5": float(np.mean(dt) * 1e5),
             "d_cham_body_x1e5": float(np.mean(db) * 1e5),
             "limb_end_mm": {k: round(float(np.nanmean([r[k] for r in limbs])) * 1e3, 2)
-                            for k in LIMB_ENDS}}
+                            for k in REACHES}}

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from fite_core.body.lbs import body_in_canonical_pose, canonical_pose
-from fite_core.body.model import BodyModel
+from fite_core.body.model import LIMB_ENDS, BodyModel
 from fite_core.data.subject import open_subject
 from fite_core.errors import FiteError
 from fite_core.geometry.mesh import (
@@ -124,10 +124,6 @@ def _dilate(mask: np.ndarray) -> np.ndarray:
 
 
 
-LIMB_END_GROUPS: tuple[tuple[int, ...], ...] = ((20, 22), (21, 23), (7, 10), (8, 11))
-"""The body's limb ends, by the joints that dominate their vertices: each wrist with its
-hand, each ankle with its foot."""
-
 LIMB_END_REACH = 0.03
 """How far from a limb end's body vertices (metres) the body joins the occupancy."""
 
@@ -135,7 +131,8 @@ LIMB_END_REACH = 0.03
 def add_body_ends(grid: GridLevel, canon: np.ndarray, faces: np.ndarray, weights: np.ndarray
                   ) -> int:
     """Join the body's limb ends to a grid of occupancy logits, in place: within
-    :data:`LIMB_END_REACH` of the vertices of each :data:`LIMB_END_GROUPS` group, the value
+    :data:`LIMB_END_REACH` of the vertices of each hand and foot
+    (:data:`~fite_core.body.model.LIMB_ENDS`), the value
     becomes the larger of its own and the body's ``-signed distance / cell`` (so a clothed
     surface that reaches past the body keeps its shape, and an eroded one reaches the
     body's). ``canon [V,3]``, ``faces [F,3]``: the canonical body; ``weights [V,24]``.
@@ -147,7 +144,7 @@ def add_body_ends(grid: GridLevel, canon: np.ndarray, faces: np.ndarray, weights
     dominant = weights.argmax(1)
     size = np.array(grid.values.shape)
     changed = 0
-    for group in LIMB_END_GROUPS:
+    for group in LIMB_ENDS.values():
         ends = canon[np.isin(dominant, group)]
         if not len(ends):
             continue

@@ -11,6 +11,7 @@ are a function of the config, so a resumed run repeats the uninterrupted run's l
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 from collections.abc import Callable, Mapping
@@ -23,7 +24,7 @@ import torch.nn.functional as F
 from fite_core.body.lbs import body_in_canonical_pose
 from fite_core.body.model import BodyModel
 from fite_core.data.subject import filter_motions, open_subject, select_frames
-from fite_core.device import default_device
+from fite_core.device import default_device, torch_threads
 from fite_core.errors import FiteError
 from fite_core.fileio import config_to_dict, save_config, write_text_atomic
 from fite_core.progress import progress as progress_bar
@@ -206,7 +207,7 @@ def train_template(
     Returns: :class:`TrainResult`.
     """
     run = RunFolder(run_dir)
-    with run.lock():
+    with run.lock(), contextlib.ExitStack() as stack:
         if config is None and run.config_path.exists():
             config = load_run_config(run.path)
         config = config or profile_config("cpu")
@@ -221,8 +222,7 @@ def train_template(
         subject = open_subject(subject_dir)
         body = subject.load_body()
         cfg, ckpt = prepare_run(run, subject_dir, config, (RUN_FORMAT,))
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
+        stack.enter_context(torch_threads(cfg.threads))
         device = default_device()
         paths = training_frames(subject, cfg)
         if field is None:

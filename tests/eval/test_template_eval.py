@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fite_core.data.subject import open_subject
-from fite_core.eval.template import LIMB_ENDS, evaluate_template
+from fite_core.eval.template import REACHES, evaluate_template
 from fite_core.template.package import template_from_body
 from tests.helpers import write_posed_subject
 
@@ -30,8 +30,8 @@ def test_limb_ends_of_the_body_against_scans_of_a_longer_hand(tmp_path, open_bod
     sub = open_subject(root)  # names the open body: the template is the unchanged body's
     rep = evaluate_template(template_from_body(open_body, 500), sub)
     err = rep["limb_end_mm"]
-    assert set(err) == set(LIMB_ENDS)
+    assert set(err) == set(REACHES)
     # the reach is measured along the wrist-to-hand bone, which the +x shift meets obliquely
     # (at 38 degrees in the open body): between half the shift and all of it
     assert -extra * 1e3 - 1.0 < err["L_hand"] < -extra * 1e3 / 2 + 1.0, err
-    assert all(abs(err[k]) < 1.0 for k in LIMB_ENDS if k != "L_hand"), err
+    assert all(abs(err[k]) < 1.0 for k in REACHES if k != "L_hand"), err
