@@ -27,9 +27,11 @@ def tiny(**over):
 
 def test_resume_after_interrupt_repeats_the_loss_curve(tmp_path, open_body, gaussian_field):
     subj = write_posed_subject(tmp_path / "subj", open_body)
-    cfg = tiny(steps=8, checkpoint_every=4)
+    cfg = tiny(steps=8, checkpoint_every=4, threads=1)
+    threads = torch.get_num_threads()
     straight = train_template(subj, tmp_path / "a", cfg, field=gaussian_field, progress=False)
     assert straight.step == 8 and straight.iou is not None
+    assert torch.get_num_threads() == threads  # the run's own thread count is given back
 
     def stop(step, loss):
         if step == 6:
