@@ -125,8 +125,9 @@ def initial_pose(rest: np.ndarray, weights: np.ndarray, parents: np.ndarray,
     """A starting pose ``[72]`` that takes the rest vertices ``rest [V, 3]`` close to
     ``target [V, 3]``: each joint's world rotation from the vertices it dominates among the
     ``used [V]`` ones (the parent's where fewer than 4), relative to its parent's."""
-    dominant = np.where(np.ones(len(rest), bool) if used is None else used,
-                        weights.argmax(1), -1)
+    dominant = weights.argmax(1)
+    if used is not None:
+        dominant[~used] = -1
     world = np.zeros((24, 3, 3))
     local = np.zeros((24, 3, 3))
     for k in range(24):

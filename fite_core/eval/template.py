@@ -16,18 +16,18 @@ from fite_core.template.package import ClothedTemplate
 # ----------------------------------------------------------------------------- evaluation
 
 
-def pose_canonical_points(body: BodyModel, points: np.ndarray, normals: np.ndarray,
+def pose_canonical_points(body: BodyModel, points: np.ndarray, normals: np.ndarray | None,
                           weights: np.ndarray, pose: np.ndarray, transl: np.ndarray
-                          ) -> tuple[np.ndarray, np.ndarray]:
-    """LBS of canonical points ``[N,3]`` (normals ``[N,3]``, weights ``[N,24]``) to one frame's
-    ``pose [72]`` + ``transl [3]``. Returns posed ``(points [N,3], normals [N,3])``."""
+                          ) -> tuple[np.ndarray, np.ndarray | None]:
+    """LBS of canonical points ``[N,3]`` (normals ``[N,3]`` or None, weights ``[N,24]``) to
+    one frame's ``pose [72]`` + ``transl [3]``. Returns posed ``(points [N,3], normals
+    [N,3] or None)``."""
     def t32(a: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(np.asarray(a, np.float32))
 
     out, n = pose_points(t32(points), t32(weights), canonical_to_posed_transforms(body, pose),
-                         t32(transl).reshape(1, 3), t32(normals))
-    assert n is not None
-    return out[0].numpy(), n[0].numpy()
+                         t32(transl).reshape(1, 3), None if normals is None else t32(normals))
+    return out[0].numpy(), None if n is None else n[0].numpy()
 
 
 REACHES: dict[str, tuple[int, int, tuple[int, ...]]] = {
@@ -94,9 +94,8 @@ def evaluate_template(tpl: ClothedTemplate, subject: Any, split: str = "test",
                                        minimal.point_weights, fr.pose, fr.transl)
         mt = point_metrics(pp, pn, fr.scan_pc, fr.scan_n)
         mb = point_metrics(bp, bn, fr.scan_pc, fr.scan_n)
-        mesh, _ = pose_canonical_points(body, tpl.mesh_vertices,
-                                        np.broadcast_to([0.0, 1.0, 0.0], tpl.mesh_vertices.shape),
-                                        tpl.mesh_weights, fr.pose, fr.transl)
+        mesh, _ = pose_canonical_points(body, tpl.mesh_vertices, None, tpl.mesh_weights,
+                                        fr.pose, fr.transl)
         limbs.append(limb_end_errors(body, fr.pose, fr.transl, mesh, fr.scan_v))
         dt.append(mt["d_cham"])
         db.append(mb["d_cham"])

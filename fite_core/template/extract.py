@@ -252,11 +252,13 @@ def extract_template(net: OccupancyNetwork, field: WeightField, body: BodyModel,
                              "dense": [(cfg.coarse_res * 2 ** k + 1) ** 3
                                        for k in range(len(grids))],
                              "grid_s": t_grid, "cond_mode": cfg.cond_mode}
+    # once per grid: the low and the high level may be the same one
+    ends = {lv: add_body_ends(grids[lv], canon, body.faces, body.weights)
+            for lv in {low_lv, high_lv}} if cfg.body_ends else {}
     meshes = {}
     for name, lv in (("low", low_lv), ("high", high_lv)):
-        if cfg.body_ends:
-            stats[f"{name}_body_end_points"] = add_body_ends(grids[lv], canon, body.faces,
-                                                             body.weights)
+        if lv in ends:
+            stats[f"{name}_body_end_points"] = ends[lv]
         v, f = grid_mesh(grids[lv])
         ncomp, _ = mesh_components(f, len(v))
         v, f = largest_components(v, f)
