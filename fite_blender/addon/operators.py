@@ -59,7 +59,8 @@ class FiteSceneSettings(bpy.types.PropertyGroup):
     """Panel inputs, saved with the .blend (``scene.fite``)."""
 
     body: StringProperty(name="Body", default="open",
-                         description="'open' (the shipped body) or an SMPL .pkl/.npz file")
+                         description="'open' (the shipped body) or an SMPL or SMPL-X "
+                                     ".pkl/.npz file")
     run_dir: StringProperty(name="Avatar Run", subtype="DIR_PATH", options=PATH_OPTIONS,
                             description="a stage-two run folder (config.toml, checkpoint.pt)")
     armature: PointerProperty(name="Armature", type=bpy.types.Object,
@@ -232,7 +233,7 @@ class FITE_OT_import_motion(Reporting, bpy.types.Operator, ImportHelper):
     filename_ext = ".npz"
     filter_glob: StringProperty(default="*.npz", options={"HIDDEN"})
     body: StringProperty(name="Body", default="open",
-                         description="'open' or an SMPL .pkl/.npz file")
+                         description="'open' or an SMPL or SMPL-X .pkl/.npz file")
     frame_start: IntProperty(name="Start Frame", default=1)
     fps_mode: EnumProperty(name="Frame Rate", default="SCENE_FROM_MOTION", items=[
         ("SCENE_FROM_MOTION", "Set Scene FPS", "set the scene frame rate to the motion's"),
