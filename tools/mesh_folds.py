@@ -1,9 +1,10 @@
 """How much of an avatar's mesh output folds over on motions: the share of the mesh's area
 turned over against the same mesh posed by plain LBS (``flipped_area_fraction``), with and
-without the mesh output's smoothing passes, for each avatar and motion; one JSON line each.
+at each smoothing length of the mesh output's displacements (``--lengths``, metres; 0 =
+the decoder's own), for each avatar and motion; one JSON line each.
 
     .venv/bin/python tools/mesh_folds.py --avatar fite_core/assets/demo_avatar \
-        --motions twist,lunge,kick,arm_raise --frames 60
+        --motions twist,lunge,kick,arm_raise --frames 60 --lengths 0,0.03
 
 Where the avatar folder holds ``holdout.npz`` (the shipped demo avatar), the held-out
 motion's point d_cham and S_cos come along.
@@ -12,6 +13,7 @@ motion's point d_cham and S_cos come along.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -28,24 +30,24 @@ def main() -> None:
     ap.add_argument("--motions", default="twist,lunge,kick,arm_raise",
                     help="motion files or built-in names, comma-separated")
     ap.add_argument("--frames", type=int, default=60, help="frames per built-in motion")
+    ap.add_argument("--lengths", default="0,0.03",
+                    help="smoothing lengths in metres, comma-separated")
     args = ap.parse_args()
+    lengths = [float(x) for x in args.lengths.split(",")]
     for run in args.avatar.split(","):
         av = Avatar.load(run)
         faces = av.mesh_faces
-        smooth = av.config.mesh_smooth
         for spec in args.motions.split(","):
             motion = load_motion(spec, frames=args.frames).retarget(
                 np.asarray(av.template.body_joints[0]))
             poses, transl = motion.poses, motion.transl
-            lbs = av.pose_mesh_lbs(poses, transl)
             row = {"avatar": run, "motion": spec, "frames": len(poses)}
-            for passes in (smooth, 0):
-                av.config.mesh_smooth = passes
-                mesh = av.pose_mesh(poses, transl)
+            for length in lengths:
+                av.config = dataclasses.replace(av.config, mesh_smooth_length=length)
+                mesh, lbs = av.pose_mesh_and_lbs(poses, transl)
                 share = np.mean([flipped_area_fraction(m, r, faces)
                                  for m, r in zip(mesh, lbs, strict=True)])
-                row[f"flipped_pct_{passes}_passes"] = round(100 * float(share), 3)
-            av.config.mesh_smooth = smooth
+                row[f"flipped_pct_{length:g}_m"] = round(100 * float(share), 3)
             print(json.dumps(row), flush=True)
         holdout = Path(run) / "holdout.npz"
         if holdout.exists():

@@ -3,13 +3,24 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any
 
 from fite_core.errors import FiteError
+from fite_core.fileio import config_from_dict, read_toml
 
 CORRECTION_SCALE = 0.005
 
 OFFSET_SCALE = 0.01
+
+MESH_SMOOTH_LENGTH = 0.03
+"""Default smoothing length (metres) of the mesh output's displacements (docs/design.md
+§9.7): about three trained-point spacings of the ``cpu`` profile, which takes the decoder's
+crumple off a loose skirt's hem."""
+
+LEGACY_KEYS = ("mesh_smooth",)
+"""Keys that older run folders' ``config.toml`` may hold and that are now ignored
+(``mesh_smooth``, a smoothing pass count, became ``mesh_smooth_length``)."""
 
 
 
@@ -23,7 +34,8 @@ class AvatarConfig:
     ``lambda_n_early`` (250 of 400 epochs in the paper). ``lr_decay``: the final fraction of
     training over which both learning rates fall (half cosine) to 5 % (0 = constant, the
     paper's). ``mesh_knn``: neighbours whose features a mesh vertex takes;
-    ``mesh_smooth``: smoothing passes over the mesh output's displacements from plain LBS.
+    ``mesh_smooth_length``: metres over which the mesh output's displacements from plain
+    LBS are smoothed (:class:`fite_core.geometry.mesh.MeshSmoother`; 0 = the decoder's own).
     ``lambda_smooth``: weight of the offset smoothness term (not the paper's; 0 there).
     ``precision``: ``fp32``, ``bf16`` or ``auto`` (bf16 where the CPU or GPU has it
     natively): the U-Nets and the decoder train in it under autocast; posing, the losses
@@ -55,7 +67,7 @@ class AvatarConfig:
     checkpoint_every: int = 200
     log_every: int = 10
     mesh_knn: int = 8
-    mesh_smooth: int = 10
+    mesh_smooth_length: float = MESH_SMOOTH_LENGTH
     precision: str = "fp32"
     seed: int = 0
 
@@ -90,6 +102,14 @@ def stage_one_profile(name: str) -> str:
     """The stage-one (and learned-skinning) profile that goes with stage-two profile
     ``name``: ``draft`` -> ``cpu``, the others their own name."""
     return STAGE_ONE_PROFILES.get(name, name)
+
+
+
+def load_avatar_config(path: str | Path) -> AvatarConfig:
+    """The :class:`AvatarConfig` saved at ``path`` (a run's ``config.toml``); the
+    :data:`LEGACY_KEYS` of older runs are dropped, so their defaults apply."""
+    data = {k: v for k, v in read_toml(path).items() if k not in LEGACY_KEYS}
+    return config_from_dict(AvatarConfig, data, path)
 
 
 

@@ -46,14 +46,18 @@ class MeshMaskConfig:
     its posed-to-canonical area ratio exceeds ``max_stretch``, the median of the largest
     distance from its probe points (centroid, edge midpoints, three inner points) to the
     frame's scan exceeds ``max_distance`` metres, or the median cosine between its normal
-    and its normal under plain LBS is below ``min_normal_dot`` (a folded face). When fewer
-    than ``min_kept`` of the faces pass, the avatar does not sit on its scans (too short a
-    training, too sparse a scan) and the mask keeps every face instead.
+    and its normal under plain LBS is below ``min_normal_dot`` (a folded face). A dropped
+    region (faces joined by edges) of less than ``min_hole_area`` square metres of canonical
+    area is kept after all: a hole that small would show the inside of the surface as a
+    dark speck in a render, while the parts to drop (a hem's cap, webbing) are large. When
+    fewer than ``min_kept`` of the faces pass, the avatar does not sit on its scans (too
+    short a training, too sparse a scan) and the mask keeps every face instead.
     """
 
     max_stretch: float = 2.0
     max_distance: float = 0.02
     min_normal_dot: float = 0.5
+    min_hole_area: float = 2e-3
     frames: int = 16
     min_kept: float = 0.5
 
@@ -93,8 +97,26 @@ def fit_face_mask(canonical: np.ndarray, faces: np.ndarray, posed: Sequence[np.n
                         for v, r in zip(posed, skinned, strict=True)], axis=0)
     keep = ((stretch <= config.max_stretch) & (dist <= config.max_distance)
             & (cosine >= config.min_normal_dot))
+    keep = fill_small_holes(canonical, faces, keep, config.min_hole_area)
     if keep.mean() < config.min_kept:
         return np.ones(len(faces), dtype=bool)
+    return keep
+
+
+
+def fill_small_holes(vertices: np.ndarray, faces: np.ndarray, keep: np.ndarray,
+                     min_area: float) -> np.ndarray:
+    """``keep [F]`` with every dropped region (dropped faces joined by edges) whose area on
+    ``(vertices [V,3], faces [F,3])`` is below ``min_area`` kept again."""
+    from fite_core.geometry.mesh import face_areas, face_components
+
+    keep = np.asarray(keep, dtype=bool).copy()
+    dropped = np.flatnonzero(~keep)
+    if len(dropped) == 0 or min_area <= 0:
+        return keep
+    labels = face_components(np.asarray(faces)[dropped])
+    area = np.bincount(labels, face_areas(vertices, np.asarray(faces)[dropped]))
+    keep[dropped[area[labels] < min_area]] = True
     return keep
 
 

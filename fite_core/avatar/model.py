@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from fite_core.avatar.config import AvatarConfig
+from fite_core.avatar.config import AvatarConfig, load_avatar_config
 from fite_core.avatar.decode import SubjectState, check_motion, decode_points, lbs_template
 from fite_core.avatar.features import idw_features
 from fite_core.avatar.mesh_mask import load_mesh_mask
@@ -23,12 +23,10 @@ from fite_core.avatar.posmap import PosmapConfig
 from fite_core.body.lbs import skin_points
 from fite_core.device import resolve_device, resolve_precision
 from fite_core.errors import FiteError
-from fite_core.fileio import load_config
 from fite_core.geometry.mesh import (
+    MeshSmoother,
     compact_faces,
     sample_mesh_surface,
-    smooth_vertex_values,
-    smoothing_step,
 )
 from fite_core.runs import CHECKPOINT_FILE, CONFIG_FILE, load_checkpoint_file
 from fite_core.template.package import ClothedTemplate
@@ -117,7 +115,7 @@ class Avatar:
         if not ck_path.exists():
             raise FiteError("no checkpoint in the run folder (train it first, or pick the "
                             "folder that holds checkpoint.pt)", path=ck_path)
-        config = load_config(AvatarConfig, run_dir / CONFIG_FILE)
+        config = load_avatar_config(run_dir / CONFIG_FILE)
         dev = resolve_device(device)
         ck = load_checkpoint(ck_path)
         nets, states, feats = build_from_checkpoint(run_dir, config, ck, dev)
@@ -249,7 +247,13 @@ class Avatar:
         decoder evaluated at the template mesh vertices that a kept face uses
         (:attr:`mesh_vertex_index`), with geometric features carried over by kNN
         inverse-distance weighting; its displacements from plain LBS are then smoothed
-        over the mesh (``config.mesh_smooth`` passes)."""
+        over the mesh at ``config.mesh_smooth_length`` metres."""
+        return self.pose_mesh_and_lbs(poses, transl, frame_batch)[0]
+
+    def pose_mesh_and_lbs(self, poses: Any, transl: Any, frame_batch: int = 4
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`pose_mesh` and :meth:`pose_mesh_lbs` of the same frames, the LBS posing
+        done once: ``(mesh, lbs) [T, Vk, 3]`` x 2."""
         feats, mv, mw, uv = self._mesh_inputs()
         p, t = check_motion(poses, transl)
         out = []
@@ -260,13 +264,13 @@ class Avatar:
                     uv=uv, dtype=self.dtype)
                 out.append(o["points"].float().cpu().numpy())
         verts = np.concatenate(out)
-        if self.config.mesh_smooth > 0:
-            if self._smoother is None:
-                self._smoother = smoothing_step(self.mesh_faces, len(self.mesh_vertex_index))
-            skinned = self.pose_mesh_lbs(poses, transl)
-            verts = skinned + smooth_vertex_values(verts - skinned, self._smoother,
-                                                   self.config.mesh_smooth)
-        return verts
+        skinned = self.pose_mesh_lbs(p, t)
+        length = self.config.mesh_smooth_length
+        if length > 0:
+            if self._smoother is None or self._smoother.length != length:
+                self._smoother = MeshSmoother(mv.cpu().numpy(), self.mesh_faces, length)
+            verts = skinned + self._smoother(verts - skinned)
+        return verts, skinned
 
     def pose_mesh_lbs(self, poses: Any, transl: Any) -> np.ndarray:
         """The mesh vertices of :meth:`pose_mesh` posed by plain LBS with their own weights

@@ -30,7 +30,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from fite_core.avatar.config import PROFILES, AvatarConfig, profile_config, stage_one_profile
+from fite_core.avatar.config import (
+    PROFILES,
+    AvatarConfig,
+    load_avatar_config,
+    profile_config,
+    stage_one_profile,
+)
 from fite_core.avatar.features import features_from_subjects
 from fite_core.avatar.mesh_mask import MESH_MASK_FILE
 from fite_core.avatar.model import (
@@ -188,7 +194,7 @@ def make_scan_avatar(subject_dir: str | Path, out: str | Path,
     report = report or (lambda stage: None)
     stages = _Stages(out / STAGES_FILE)
     dev = resolve_device(device)
-    prior_config = load_config(AvatarConfig, prior / CONFIG_FILE)
+    prior_config = load_avatar_config(prior / CONFIG_FILE)
     prior_ck = load_checkpoint(prior / CHECKPOINT_FILE)
     prior_points = int(max(len(i) for i in prior_ck["point_index"]))
     points = int(config.points or prior_points)

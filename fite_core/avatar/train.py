@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from fite_core.avatar.config import AvatarConfig
+from fite_core.avatar.config import AvatarConfig, load_avatar_config
 from fite_core.avatar.decode import SubjectState, decode_points
 from fite_core.avatar.features import model_point_index
 from fite_core.avatar.losses import (
@@ -57,7 +57,7 @@ from fite_core.distributed import (
     use_global_batch_norm,
 )
 from fite_core.errors import FiteError
-from fite_core.fileio import load_config, save_config
+from fite_core.fileio import save_config
 from fite_core.runs import LoopResult, RunFolder, run_loop
 from fite_core.template.package import ClothedTemplate
 
@@ -362,7 +362,7 @@ def finish_run(run: RunFolder, result: LoopResult, data: list[SubjectFrames],
 
 def config_from_run(run: str | Path) -> AvatarConfig:
     """The :class:`AvatarConfig` saved in a stage-two run folder."""
-    return load_config(AvatarConfig, Path(run) / "config.toml")
+    return load_avatar_config(Path(run) / "config.toml")
 
 
 def fit_mesh_masks(avatar_run: str | Path, frames: Sequence[Any],
@@ -385,8 +385,7 @@ def fit_mesh_masks(avatar_run: str | Path, frames: Sequence[Any],
                                               mesh_mask=False)
         count = min(max(1, config.frames), data.num_frames)
         pick = np.unique(np.linspace(0, data.num_frames - 1, count).round().astype(int))
-        posed = av.pose_mesh(data.poses[pick], data.transl[pick])
-        skinned = av.pose_mesh_lbs(data.poses[pick], data.transl[pick])
+        posed, skinned = av.pose_mesh_and_lbs(data.poses[pick], data.transl[pick])
         masks.append(fit_face_mask(np.asarray(av.template.mesh_vertices), av.mesh_faces,
                                    list(posed), [data.points[i] for i in pick], config,
                                    list(skinned)))

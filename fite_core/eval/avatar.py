@@ -36,9 +36,9 @@ def evaluate_avatar(run: str | Path, subject_dir: str | Path, split: str = "test
         bp, bn = av.pose_template(data.poses[i:i + 1], data.transl[i:i + 1])
         fite.append(point_metrics(pts[0], nrm[0], data.points[i], data.normals[i]))
         base.append(point_metrics(bp[0], bn[0], data.points[i], data.normals[i]))
-        mv = av.pose_mesh(data.poses[i:i + 1], data.transl[i:i + 1])[0]
-        flipped.append(flipped_area_fraction(
-            mv, av.pose_mesh_lbs(data.poses[i:i + 1], data.transl[i:i + 1])[0], faces))
+        mv, lbs = (m[0] for m in av.pose_mesh_and_lbs(data.poses[i:i + 1],
+                                                       data.transl[i:i + 1]))
+        flipped.append(flipped_area_fraction(mv, lbs, faces))
         mesh.append(mesh_point_metrics(mv, faces, data.points[i], data.normals[i], seed=i))
         mesh_few.append(mesh_point_metrics(mv, faces, data.points[i], data.normals[i],
                                            samples=av.num_points, seed=i))

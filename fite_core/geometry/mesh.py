@@ -7,8 +7,6 @@ inside/outside for open and layered scans.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
@@ -97,6 +95,23 @@ def mesh_components(f: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
 
 
 
+def face_components(faces: np.ndarray) -> np.ndarray:
+    """Connected components of triangles ``[F, 3]`` over shared edges: a label per face
+    ``[F]`` (int64; faces that touch only at a vertex are apart)."""
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) == 0:
+        return np.zeros(0, np.int64)
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 0), 1)
+    key = e[:, 0] * (int(f.max()) + 1) + e[:, 1]
+    face = np.tile(np.arange(len(f)), 3)
+    order = np.argsort(key, kind="stable")
+    same = key[order][1:] == key[order][:-1]
+    a, b = face[order][:-1][same], face[order][1:][same]
+    adj = sparse.coo_matrix((np.ones(len(a)), (a, b)), shape=(len(f),) * 2)
+    return csgraph.connected_components(adj, directed=False)[1].astype(np.int64)
+
+
+
 def is_watertight(f: np.ndarray) -> bool:
     """Every edge shared by exactly two faces, with opposite orientations."""
     if len(f) == 0:
@@ -164,30 +179,39 @@ def boundary_vertices(n: int, faces: np.ndarray) -> np.ndarray:
 
 
 
-def smoothing_step(faces: np.ndarray, num_vertices: int) -> Any:
-    """The sparse ``[V, V]`` operator of one smoothing pass, ``v <- (v + mean of the mesh
-    neighbours' v) / 2``, for ``faces [F, 3]``."""
-    import scipy.sparse as sp
+class MeshSmoother:
+    """Screened smoothing of per-vertex values over a mesh, at a length in metres.
 
-    faces = np.asarray(faces, dtype=np.int64)
-    i = faces[:, [0, 1, 2, 1, 2, 0]].ravel()
-    j = faces[:, [1, 2, 0, 0, 1, 2]].ravel()
-    n = int(num_vertices)
-    adj = sp.csr_matrix((np.ones(len(i)), (i, j)), shape=(n, n))
-    adj.data[:] = 1.0  # an edge shared by two faces counts once
-    deg = np.maximum(np.asarray(adj.sum(1)).ravel(), 1.0)
-    return (0.5 * (sp.identity(n, format="csr") + sp.diags(1.0 / deg) @ adj)).tocsr()
+    Solves ``(I + length^2 L) u = values`` per frame and channel, where ``L`` is the graph
+    Laplacian with edge weights ``2 / (3 |e|^2)`` (on a regular triangulation, the negative
+    Laplace operator, whatever the edge length). The smoothing kernel falls off over about
+    ``length`` on the surface, on a coarse mesh or a fine one alike; constants are kept
+    exactly. ``vertices [V, 3]``, ``faces [F, 3]``; the factorisation is made once.
+    """
 
+    MIN_EDGE = 1e-4
+    """Edges shorter than this (metres; marching cubes makes some) weigh as this long."""
 
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, length: float) -> None:
+        from scipy.sparse.linalg import splu
 
-def smooth_vertex_values(values: np.ndarray, step: Any, passes: int) -> np.ndarray:
-    """``passes`` applications of :func:`smoothing_step`'s ``step`` to ``values [T, V, C]``
-    (per frame and vertex); returns the same shape and dtype."""
-    t, n, c = values.shape
-    flat = values.transpose(1, 0, 2).reshape(n, t * c).astype(np.float64)
-    for _ in range(passes):
-        flat = step @ flat
-    return flat.reshape(n, t, c).transpose(1, 0, 2).astype(values.dtype)
+        faces = np.asarray(faces, dtype=np.int64)
+        v = np.asarray(vertices, dtype=np.float64)
+        n = len(v)
+        e = np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), 1), axis=0)
+        length_e = np.maximum(np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1), self.MIN_EDGE)
+        w = (2.0 / 3.0) * (float(length) / length_e) ** 2
+        adj = sparse.coo_matrix((np.concatenate([w, w]), (np.concatenate([e[:, 0], e[:, 1]]),
+                                np.concatenate([e[:, 1], e[:, 0]]))), shape=(n, n)).tocsr()
+        system = sparse.diags(1.0 + np.asarray(adj.sum(1)).ravel()) - adj
+        self.length = float(length)
+        self._lu = splu(system.tocsc())
+
+    def __call__(self, values: np.ndarray) -> np.ndarray:
+        """``values [T, V, C]`` smoothed per frame and channel (same shape and dtype)."""
+        t, n, c = values.shape
+        flat = values.transpose(1, 0, 2).reshape(n, t * c).astype(np.float64)
+        return self._lu.solve(flat).reshape(n, t, c).transpose(1, 0, 2).astype(values.dtype)
 
 
 

@@ -17,10 +17,10 @@ from fite_core.avatar.model import Avatar
 from fite_core.errors import FiteError
 from fite_core.fileio import save_npz_atomic
 from fite_core.geometry.mesh import (
+    MeshSmoother,
     compact_faces,
+    face_components,
     face_normals,
-    smooth_vertex_values,
-    smoothing_step,
 )
 from tests.helpers import plane_grid
 
@@ -30,7 +30,7 @@ def test_stretched_and_off_scan_faces_are_dropped():
     scan = v + np.array([0.0, 0.0, 0.001])  # the scan hugs the mesh
     posed = v.copy()
     posed[0] += np.array([-0.05, -0.05, 0.0])  # corner vertex dragged away: its face stretches
-    cfg = MeshMaskConfig(max_stretch=2.0, max_distance=0.02)
+    cfg = MeshMaskConfig(max_stretch=2.0, max_distance=0.02, min_hole_area=0.0)
     keep = fit_face_mask(v, f, [posed] * 3, [scan] * 3, cfg)
     uses_corner = (f == 0).any(1)
     assert not keep[uses_corner].any() and keep[~uses_corner].all()
@@ -69,6 +69,26 @@ def test_mesh_mask_file_round_trip_and_errors(tmp_path):
         load_mesh_mask(tmp_path, 0, 3)
 
 
+def test_small_dropped_regions_are_kept_as_no_holes():
+    """A 20 x 20 cm sheet with 1 cm cells: one face off the scan in the middle (a speck) and
+    a 5 cm strip along an edge (a cap). Only the strip goes."""
+    v, f = plane_grid(21, 0.01)
+    scan = v.copy()
+    posed = v.copy()
+    posed[:, 2] += (v[:, 0] > 0.145) * 0.05  # the strip leaves the scan
+    centre = np.flatnonzero(np.isclose(v[:, 0], 0.10) & np.isclose(v[:, 1], 0.10))[0]
+    posed[centre, 2] += 0.05  # one vertex: its six faces leave the scan
+    strip = (v[f][:, :, 0] > 0.145).any(1)
+    speck = (f == centre).any(1)
+    cfg = MeshMaskConfig(min_hole_area=0.0)
+    keep = fit_face_mask(v, f, [posed], [scan], cfg)
+    assert not keep[strip | speck].any() and keep[~(strip | speck)].all()
+    keep = fit_face_mask(v, f, [posed], [scan], MeshMaskConfig(min_hole_area=5e-4))
+    assert not keep[strip].any() and keep[~strip].all()
+    labels = face_components(f[speck | strip])
+    assert len(np.unique(labels)) == 2
+
+
 def test_mesh_mask_written_by_training_and_applied(tiny_avatar, tmp_path):
     assert (tiny_avatar.run / MESH_MASK_FILE).exists()
     assert (tiny_avatar.run / "mesh_mask.toml").exists()
@@ -86,13 +106,15 @@ def test_mesh_mask_written_by_training_and_applied(tiny_avatar, tmp_path):
     poses = np.random.default_rng(8).normal(0, 0.2, (2, 72))
     transl = np.zeros((2, 3))
     for av in (full, masked):  # the decoder alone (smoothing sees each mesh's own edges)
-        av.config = dataclasses.replace(av.config, mesh_smooth=0)
+        av.config = dataclasses.replace(av.config, mesh_smooth_length=0.0)
     assert np.allclose(masked.pose_mesh(poses, transl), full.pose_mesh(poses, transl)[:, vi],
                        atol=1e-5)
     # smoothing moves only the displacements from plain LBS
     lbs = masked.pose_mesh_lbs(poses, transl)
     rough = masked.pose_mesh(poses, transl)
-    masked.config = dataclasses.replace(masked.config, mesh_smooth=10)
-    smooth = masked.pose_mesh(poses, transl)
-    step = smoothing_step(fk, len(vi))
-    assert np.allclose(smooth - lbs, smooth_vertex_values(rough - lbs, step, 10), atol=1e-5)
+    masked.config = dataclasses.replace(masked.config, mesh_smooth_length=0.04)
+    smooth, lbs_too = masked.pose_mesh_and_lbs(poses, transl)
+    assert np.array_equal(lbs_too, lbs)
+    smoother = MeshSmoother(np.asarray(masked.template.mesh_vertices)[vi], fk, 0.04)
+    assert np.allclose(smooth - lbs, smoother(rough - lbs), atol=1e-5)
+    assert not np.allclose(smooth, rough, atol=1e-4)

@@ -33,3 +33,20 @@ def test_draft_trains_stage_one_as_cpu():
     ls_profile_config(stage_one_profile("draft"))  # exists
     with pytest.raises(FiteError, match="unknown profile"):
         template_profile("draft")
+
+
+def test_older_run_configs_load_with_their_pass_count_dropped(tmp_path):
+    """Runs saved before the mesh smoothing became a length hold ``mesh_smooth`` (passes)."""
+    from fite_core.avatar.config import MESH_SMOOTH_LENGTH, AvatarConfig, load_avatar_config
+    from fite_core.fileio import save_config
+
+    path = tmp_path / "config.toml"
+    save_config(profile_config("tiny"), path)
+    text = path.read_text().replace("mesh_smooth_length = ", "mesh_smooth = 10\nold_length = ")
+    path.write_text(text)
+    with pytest.raises(FiteError, match="old_length"):  # other unknown keys are still errors
+        load_avatar_config(path)
+    path.write_text(text.replace("old_length = 0.03\n", ""))
+    cfg = load_avatar_config(path)
+    assert isinstance(cfg, AvatarConfig) and cfg.mesh_smooth_length == MESH_SMOOTH_LENGTH
+    assert cfg.profile == "tiny"
