@@ -336,9 +336,11 @@ def new_points_mesh(name: str, points: np.ndarray, normals: np.ndarray | None) -
     return mesh
 
 
-def new_faces_mesh(name: str, vertices: np.ndarray, faces: np.ndarray) -> Any:
+def new_faces_mesh(name: str, vertices: np.ndarray, faces: np.ndarray, smooth: bool = False
+                   ) -> Any:
     """A mesh from ``vertices [V,3]`` and polygons of one size ``faces [F,k]`` (triangles,
-    quads), filled in bulk; edges computed, validated."""
+    quads), filled in bulk; edges computed, validated; shaded smooth (normals interpolated
+    from the vertices') when ``smooth``, else flat."""
     faces = np.asarray(faces)
     verts = np.ascontiguousarray(vertices, np.float32).reshape(-1, 3)
     polys = np.ascontiguousarray(faces, np.int32).reshape(len(faces), -1)
@@ -350,6 +352,7 @@ def new_faces_mesh(name: str, vertices: np.ndarray, faces: np.ndarray) -> Any:
     mesh.polygons.add(len(polys))
     mesh.polygons.foreach_set("loop_start",
                               np.arange(0, polys.size, max(polys.shape[1], 1), dtype=np.int32))
+    mesh.polygons.foreach_set("use_smooth", np.full(len(polys), bool(smooth)))
     mesh.update(calc_edges=True)
     mesh.validate()
     return mesh
@@ -447,7 +450,7 @@ def create_avatar_object(
     pts, nrm = live.evaluate(pose, transl)
     disc_radius = 0.0
     if mode == "MESH":
-        mesh = new_faces_mesh(name, pts, np.asarray(avatar.mesh_faces))
+        mesh = new_faces_mesh(name, pts, np.asarray(avatar.mesh_faces), smooth=True)
     elif mode == "SPLATS":
         from fite_core.geometry.splats import splat_faces, splat_vertices
 

@@ -752,7 +752,8 @@ def show_template(context: Any, template: Any, name: str = "FITE Template") -> A
     attribute per joint weight (``w_<joint>``)."""
     from fite_core.geometry.axes import Y_UP_TO_Z_UP_EULER
 
-    mesh = avatar_object.new_faces_mesh(name, template.mesh_vertices, template.mesh_faces)
+    mesh = avatar_object.new_faces_mesh(name, template.mesh_vertices, template.mesh_faces,
+                                        smooth=True)
     w = np.asarray(template.mesh_weights, np.float32)
     for j, (jname, _, _) in enumerate(JOINT_ITEMS):
         attr = mesh.attributes.new(f"w_{jname}", "FLOAT", "POINT")

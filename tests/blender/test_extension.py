@@ -334,6 +334,9 @@ def test_mesh_mode_matches_pose_mesh(env):
     verts, _ = _expected(env, 5, "MESH")
     assert len(obj.data.polygons) == len(env["avatar_ref"].mesh_faces)
     assert np.abs(_mesh_co(obj) - verts).max() < 2e-4
+    smooth = np.zeros(len(obj.data.polygons), bool)
+    obj.data.polygons.foreach_get("use_smooth", smooth)
+    assert smooth.all()  # shaded from vertex normals, not faceted
     bpy.data.objects.remove(obj)
 
 
