@@ -114,8 +114,9 @@ def fill_small_holes(vertices: np.ndarray, faces: np.ndarray, keep: np.ndarray,
     dropped = np.flatnonzero(~keep)
     if len(dropped) == 0 or min_area <= 0:
         return keep
-    labels = face_components(np.asarray(faces)[dropped])
-    area = np.bincount(labels, face_areas(vertices, np.asarray(faces)[dropped]))
+    sub = np.asarray(faces)[dropped]
+    labels = face_components(sub)
+    area = np.bincount(labels, face_areas(vertices, sub))
     keep[dropped[area[labels] < min_area]] = True
     return keep
 
