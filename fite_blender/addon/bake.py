@@ -35,6 +35,7 @@ from .avatar_object import (
     UID_PROP,
     add_points_modifier,
     avatar_colours,
+    corner_vertices,
     is_avatar_object,
     live_avatar,
     points_radius,
@@ -130,6 +131,9 @@ class BakeJob:
         self.usd_path = self.directory / f"{stem}.usdc"
         self._writer: Any = None
         self._colours = avatar_colours(obj)  # per point, the same in every frame
+        # a mesh avatar's PLY frames keep its triangles (the same in every frame)
+        self._faces = corner_vertices(obj.data).reshape(-1, 3).astype(np.int64) \
+            if str(obj.get(MODE_PROP)) == "MESH" else None
         self._first: tuple[np.ndarray, np.ndarray | None] | None = None
         # a bake visits each frame once: keep the live cache from filling with them
         self._live = live_avatar(obj)
@@ -166,8 +170,12 @@ class BakeJob:
                 from fite_core.geometry.splats import splat_centres
 
                 ply_pts, ply_nrm = splat_centres(pts)
-            write_ply(self.ply_dir / f"{frame:06d}.ply", ply_pts, normals=ply_nrm,
-                      colors=self._colours)
+            if self._faces is not None:
+                from fite_core.geometry.mesh import vertex_normals
+
+                ply_nrm = vertex_normals(pts, self._faces)
+            write_ply(self.ply_dir / f"{frame:06d}.ply", ply_pts, faces=self._faces,
+                      normals=ply_nrm, colors=self._colours)
         self.done += 1
         return self.done >= self.total
 

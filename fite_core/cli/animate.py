@@ -48,6 +48,7 @@ def animate(run: Path, motion: str, out: Path, formats: tuple[str, ...], mesh: b
     """Run ``fite animate``; returns a summary dict (files written, counts)."""
     from fite_core.avatar.model import Avatar
     from fite_core.fileio import save_npz_atomic
+    from fite_core.geometry.mesh import vertex_normals
     from fite_core.geometry.ply import write_ply
     from fite_core.geometry.pointcache import write_pc2
     from fite_core.motion.files import load_motion
@@ -81,7 +82,7 @@ def animate(run: Path, motion: str, out: Path, formats: tuple[str, ...], mesh: b
             written.append(str(path))
             if mverts is not None:
                 path = out / f"mesh_{t:05d}.ply"
-                write_ply(path, mverts[t], faces=faces)
+                write_ply(path, mverts[t], faces=faces, normals=vertex_normals(mverts[t], faces))
                 written.append(str(path))
     if "npz" in formats:
         arrays = {"points": pts, "normals": nrm, "poses": seq.poses, "transl": seq.transl,
@@ -96,7 +97,8 @@ def animate(run: Path, motion: str, out: Path, formats: tuple[str, ...], mesh: b
         written += [str(out / "points.pc2"), str(out / "rest_points.ply")]
         if mverts is not None:
             write_pc2(out / "mesh.pc2", mverts, start=0.0, sample_rate=1.0)
-            write_ply(out / "rest_mesh.ply", mverts[0], faces=faces)
+            write_ply(out / "rest_mesh.ply", mverts[0], faces=faces,
+                      normals=vertex_normals(mverts[0], faces))
             written += [str(out / "mesh.pc2"), str(out / "rest_mesh.ply")]
     return {"run": str(run), "motion": seq.source, "frames": int(len(pts)),
             "points": int(pts.shape[1]), "fps": float(seq.fps),

@@ -347,6 +347,11 @@ def test_colours_from_a_scan_survive_bake_ply_and_alembic(scene, tmp_path, mode)
     ply = read_ply(Path(res.ply_dir) / "000003.ply")
     assert ply.colors is not None
     np.testing.assert_allclose(ply.colors / 255.0, want, atol=1 / 255 + tol)
+    if mode == "MESH":  # the frames are meshes, with vertex normals for smooth shading
+        loops = np.empty(len(obj.data.loops), np.int32)
+        obj.data.loops.foreach_get("vertex_index", loops)
+        assert ply.faces is not None and np.array_equal(ply.faces, loops.reshape(-1, 3))
+        assert ply.normals is not None and len(ply.normals) == len(ply.vertices)
     if mode == "POINTS":  # Blender's Alembic and USD exporters write no loose-vertex colours
         return
     step = 6 if mode == "SPLATS" else 1  # the corners of a splat's hexagon
