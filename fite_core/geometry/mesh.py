@@ -198,7 +198,7 @@ class MeshSmoother:
         faces = np.asarray(faces, dtype=np.int64)
         v = np.asarray(vertices, dtype=np.float64)
         n = len(v)
-        e = np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), 1), axis=0)
+        e = mesh_edges(faces)
         length_e = np.maximum(np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1), self.MIN_EDGE)
         w = (2.0 / 3.0) * (float(length) / length_e) ** 2
         adj = sparse.coo_matrix((np.concatenate([w, w]), (np.concatenate([e[:, 0], e[:, 1]]),
