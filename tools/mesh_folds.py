@@ -36,15 +36,16 @@ def main() -> None:
     lengths = [float(x) for x in args.lengths.split(",")]
     for run in args.avatar.split(","):
         av = Avatar.load(run)
+        av.config = dataclasses.replace(av.config, mesh_smooth_length=0.0)  # the raw decoder
         faces = av.mesh_faces
         for spec in args.motions.split(","):
             motion = load_motion(spec, frames=args.frames).retarget(
                 np.asarray(av.template.body_joints[0]))
             poses, transl = motion.poses, motion.transl
             row = {"avatar": run, "motion": spec, "frames": len(poses)}
+            raw, lbs = av.pose_mesh_and_lbs(poses, transl)  # decoded once, smoothed below
             for length in lengths:
-                av.config = dataclasses.replace(av.config, mesh_smooth_length=length)
-                mesh, lbs = av.pose_mesh_and_lbs(poses, transl)
+                mesh = av.smooth_mesh(raw, lbs, length)
                 share = np.mean([flipped_area_fraction(m, r, faces)
                                  for m, r in zip(mesh, lbs, strict=True)])
                 row[f"flipped_pct_{length:g}_m"] = round(100 * float(share), 3)

@@ -263,14 +263,21 @@ class Avatar:
                     self.device), t[i:i + frame_batch].to(self.device), canon=mv, weights=mw,
                     uv=uv, dtype=self.dtype)
                 out.append(o["points"].float().cpu().numpy())
-        verts = np.concatenate(out)
         skinned = self.pose_mesh_lbs(p, t)
-        length = self.config.mesh_smooth_length
-        if length > 0:
-            if self._smoother is None or self._smoother.length != length:
-                self._smoother = MeshSmoother(mv.cpu().numpy(), self.mesh_faces, length)
-            verts = skinned + self._smoother(verts - skinned)
-        return verts, skinned
+        return self.smooth_mesh(np.concatenate(out), skinned), skinned
+
+    def smooth_mesh(self, verts: np.ndarray, skinned: np.ndarray,
+                    length: float | None = None) -> np.ndarray:
+        """Mesh vertices ``verts [T, Vk, 3]`` with their displacements from plain LBS
+        ``skinned [T, Vk, 3]`` smoothed over ``length`` metres (default
+        ``config.mesh_smooth_length``; 0 returns ``verts``)."""
+        length = self.config.mesh_smooth_length if length is None else float(length)
+        if length <= 0:
+            return verts
+        if self._smoother is None or self._smoother.length != length:
+            mv = np.asarray(self.template.mesh_vertices)[self.mesh_vertex_index]
+            self._smoother = MeshSmoother(mv, self.mesh_faces, length)
+        return skinned + self._smoother(verts - skinned)
 
     def pose_mesh_lbs(self, poses: Any, transl: Any) -> np.ndarray:
         """The mesh vertices of :meth:`pose_mesh` posed by plain LBS with their own weights
