@@ -242,7 +242,42 @@ def config_from_dict(cls: type[T], data: dict[str, Any], path: str | Path | None
         elif isinstance(v, list) and isinstance(_default_of(names[k]), tuple):
             v = tuple(v)
         kwargs[k] = v
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except FiteError as exc:  # a config's own checks: name the file and the table
+        if exc.path is not None:
+            raise
+        field = None if exc.field is None else _prefix + exc.field
+        raise FiteError(exc.message, path=path, field=field, expected=exc.expected,
+                        found=exc.found) from exc
+
+
+def check_field_types(config: Any) -> None:
+    """Refuse a dataclass ``config`` whose ``int``, ``float``, ``str`` or ``bool`` field holds
+    a value of another type (a TOML ``steps = "300"``); an ``int`` passes for a ``float``.
+    Fields of other types are not checked."""
+    hints = typing.get_type_hints(type(config))
+    for f in dataclasses.fields(config):
+        want, got = hints.get(f.name), getattr(config, f.name)
+        if want is float:
+            ok = isinstance(got, (int, float)) and not isinstance(got, bool)
+        elif want is int:
+            ok = isinstance(got, int) and not isinstance(got, bool)
+        elif want in (str, bool):
+            ok = isinstance(got, want)
+        else:
+            continue
+        if not ok:
+            raise FiteError("wrong type", field=f.name, expected=want.__name__,
+                            found=f"{got!r} ({type(got).__name__})")
+
+
+def check_fields(message: str, checks: list[tuple[str, bool, str, Any]]) -> None:
+    """Raise :class:`FiteError` ``message`` for the first ``(field, ok, expected, found)``
+    whose ``ok`` is false."""
+    for field, ok, want, got in checks:
+        if not ok:
+            raise FiteError(message, field=field, expected=want, found=repr(got))
 
 
 def _default_of(f: dataclasses.Field) -> Any:

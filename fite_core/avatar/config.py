@@ -6,8 +6,9 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+from fite_core.device import PRECISIONS
 from fite_core.errors import FiteError
-from fite_core.fileio import config_from_dict, read_toml
+from fite_core.fileio import check_field_types, check_fields, config_from_dict, read_toml
 
 CORRECTION_SCALE = 0.005
 
@@ -70,6 +71,30 @@ class AvatarConfig:
     mesh_smooth_length: float = MESH_SMOOTH_LENGTH
     precision: str = "fp32"
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        """Refuse a value the training or the mesh output would misread (a negative
+        smoothing length used to turn the smoothing off without a word)."""
+        check_field_types(self)
+        cells = 2 ** self.unet_depth if 1 <= self.unet_depth <= 12 else 0
+        non_negative = ("num_points", "scan_points", "epochs", "steps", "lambda_p", "lambda_n",
+                        "lambda_n_early", "lambda_c_reg", "lambda_r_reg", "lambda_g_reg",
+                        "lambda_smooth", "feature_init_std", "mesh_smooth_length", "lr_feat")
+        positive = ("unet_width", "decoder_width", "batch_size", "lr_net", "checkpoint_every",
+                    "log_every", "mesh_knn")
+        check_fields("bad stage-two config value", [
+            ("unet_depth", cells > 0, "1..12", self.unet_depth),
+            ("resolution", cells > 0 and self.resolution >= cells
+             and self.resolution % cells == 0, f"a positive multiple of 2**unet_depth = {cells}",
+             self.resolution),
+            *((k, getattr(self, k) >= 0, ">= 0", getattr(self, k)) for k in non_negative),
+            *((k, getattr(self, k) > 0, "> 0", getattr(self, k)) for k in positive),
+            ("steps", self.steps > 0 or self.epochs > 0, "> 0 where epochs = 0", self.steps),
+            ("lr_decay", 0.0 <= self.lr_decay <= 1.0, "0..1", self.lr_decay),
+            ("normal_start", 0.0 <= self.normal_start <= 1.0, "0..1", self.normal_start),
+            ("precision", self.precision in PRECISIONS, f"one of {list(PRECISIONS)}",
+             self.precision),
+        ])
 
 
 

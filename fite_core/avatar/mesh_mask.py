@@ -23,7 +23,14 @@ from pathlib import Path
 import numpy as np
 
 from fite_core.errors import FiteError
-from fite_core.fileio import load_npz_format, require_array, save_config, save_npz_atomic
+from fite_core.fileio import (
+    check_field_types,
+    check_fields,
+    load_npz_format,
+    require_array,
+    save_config,
+    save_npz_atomic,
+)
 
 MESH_MASK_FILE = "mesh_mask.npz"
 
@@ -60,6 +67,18 @@ class MeshMaskConfig:
     min_hole_area: float = 2e-3
     frames: int = 16
     min_kept: float = 0.5
+
+    def __post_init__(self) -> None:
+        check_field_types(self)
+        check_fields("bad mesh mask config value", [
+            ("max_stretch", self.max_stretch >= 1.0, ">= 1", self.max_stretch),
+            ("max_distance", self.max_distance > 0, "> 0", self.max_distance),
+            ("min_normal_dot", -1.0 <= self.min_normal_dot <= 1.0, "-1..1",
+             self.min_normal_dot),
+            ("min_hole_area", self.min_hole_area >= 0, ">= 0", self.min_hole_area),
+            ("frames", self.frames >= 1, ">= 1", self.frames),
+            ("min_kept", 0.0 <= self.min_kept <= 1.0, "0..1", self.min_kept),
+        ])
 
 
 

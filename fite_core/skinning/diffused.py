@@ -33,6 +33,7 @@ from fite_core.body.lbs import (
 from fite_core.body.model import NUM_JOINTS, BodyModel
 from fite_core.errors import FiteError
 from fite_core.fileio import (
+    check_fields,
     config_from_dict,
     load_npz_format,
     require_array,
@@ -104,10 +105,7 @@ class DiffusedFieldConfig:
             ("storage", self.storage in ("float32", "float16"), "'float32' or 'float16'",
              self.storage),
         ]
-        for field, ok, want, got in checks:
-            if not ok:
-                raise FiteError("bad skinning config value", field=field, expected=want,
-                                found=repr(got))
+        check_fields("bad skinning config value", checks)
 
     def chunk(self) -> int:
         """Channels per solve chunk (auto: about 25M unknowns at once, a divisor of 24)."""

@@ -50,3 +50,44 @@ def test_older_run_configs_load_with_their_pass_count_dropped(tmp_path):
     cfg = load_avatar_config(path)
     assert isinstance(cfg, AvatarConfig) and cfg.mesh_smooth_length == MESH_SMOOTH_LENGTH
     assert cfg.profile == "tiny"
+
+
+@pytest.mark.parametrize(("override", "field", "expected"), [
+    ({"mesh_smooth_length": -0.03}, "mesh_smooth_length", ">= 0"),
+    ({"steps": "300"}, "steps", "expected int"),
+    ({"lambda_p": True}, "lambda_p", "expected float"),
+    ({"resolution": 96}, "resolution", "multiple of 2\\*\\*unet_depth = 64"),
+    ({"precision": "fp16"}, "precision", "one of"),
+    ({"steps": 0, "epochs": 0}, "steps", "epochs = 0"),
+    ({"lr_decay": 1.5}, "lr_decay", "0..1"),
+    ({"batch_size": 0}, "batch_size", "> 0"),
+])
+def test_a_bad_stage_two_value_is_refused_by_name(override, field, expected):
+    """A value the training or the mesh output would misread is an error naming the field;
+    before, a negative smoothing length silently turned the smoothing off."""
+    with pytest.raises(FiteError, match=f"field '{field}'.*{expected}"):
+        profile_config("draft", **override)
+
+
+def test_a_bad_value_in_a_run_config_names_the_file(tmp_path):
+    from fite_core.avatar.config import load_avatar_config
+    from fite_core.fileio import save_config
+
+    path = tmp_path / "config.toml"
+    save_config(profile_config("tiny"), path)
+    assert load_avatar_config(path) == profile_config("tiny")
+    path.write_text(path.read_text().replace("mesh_knn = 8", "mesh_knn = 0"))
+    with pytest.raises(FiteError, match=f"{path}: field 'mesh_knn'.*> 0"):
+        load_avatar_config(path)
+
+
+def test_every_profile_and_the_mesh_mask_defaults_pass_their_own_checks():
+    from fite_core.avatar.mesh_mask import MeshMaskConfig
+
+    for name in PROFILES:
+        profile_config(name)
+    MeshMaskConfig()
+    with pytest.raises(FiteError, match="field 'min_hole_area'.*>= 0"):
+        MeshMaskConfig(min_hole_area=-1e-3)
+    with pytest.raises(FiteError, match="field 'frames'.*int"):
+        MeshMaskConfig(frames=2.5)
