@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import numbers
 import os
 import shutil
 import tempfile
@@ -254,15 +255,16 @@ def config_from_dict(cls: type[T], data: dict[str, Any], path: str | Path | None
 
 def check_field_types(config: Any) -> None:
     """Refuse a dataclass ``config`` whose ``int``, ``float``, ``str`` or ``bool`` field holds
-    a value of another type (a TOML ``steps = "300"``); an ``int`` passes for a ``float``.
-    Fields of other types are not checked."""
+    a value of another type (a TOML ``steps = "300"``); any integer (numpy's too) passes for
+    an ``int``, any real number for a ``float``, but not a ``bool``. Fields of other types are
+    not checked."""
     hints = typing.get_type_hints(type(config))
     for f in dataclasses.fields(config):
         want, got = hints.get(f.name), getattr(config, f.name)
         if want is float:
-            ok = isinstance(got, (int, float)) and not isinstance(got, bool)
+            ok = isinstance(got, numbers.Real) and not isinstance(got, bool)
         elif want is int:
-            ok = isinstance(got, int) and not isinstance(got, bool)
+            ok = isinstance(got, numbers.Integral) and not isinstance(got, bool)
         elif want in (str, bool):
             ok = isinstance(got, want)
         else:

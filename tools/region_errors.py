@@ -35,7 +35,8 @@ def main() -> None:
     ap.add_argument("--subject", required=True, type=Path)
     ap.add_argument("--variants", default="POP+PPE,FITE,LBS")
     ap.add_argument("--away", type=float, default=AWAY_DISTANCE)
-    ap.add_argument("--max-frames", type=int, default=0, help="every Nth frame (0 = all)")
+    ap.add_argument("--max-frames", type=int, default=0,
+                    help="about N frames, evenly spaced (0 = all)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args()

@@ -3,6 +3,7 @@ with each where one name trains both stages."""
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from fite_core.avatar.config import PROFILES, profile_config, stage_one_profile
@@ -86,6 +87,9 @@ def test_every_profile_and_the_mesh_mask_defaults_pass_their_own_checks():
 
     for name in PROFILES:
         profile_config(name)
+    # numpy's numbers pass for Python's (counts computed with numpy)
+    assert profile_config("draft", num_points=np.int64(100), lr_feat=np.float32(1e-3)).num_points \
+        == 100
     MeshMaskConfig()
     with pytest.raises(FiteError, match="field 'min_hole_area'.*>= 0"):
         MeshMaskConfig(min_hole_area=-1e-3)
