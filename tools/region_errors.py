@@ -24,7 +24,7 @@ import numpy as np
 def main() -> None:
     from fite_core.body.lbs import pose_body
     from fite_core.data.splits import frame_kinds
-    from fite_core.data.subject import open_subject
+    from fite_core.data.subject import open_subject, select_frames
     from fite_core.eval.regions import AWAY_DISTANCE, REGION_NAMES, region_errors, vertex_regions
     from fite_core.eval.variants import EvalConfig, load_variant_model, parse_variants
     from fite_core.fileio import config_from_dict, read_toml
@@ -36,7 +36,7 @@ def main() -> None:
     ap.add_argument("--variants", default="POP+PPE,FITE,LBS")
     ap.add_argument("--away", type=float, default=AWAY_DISTANCE)
     ap.add_argument("--max-frames", type=int, default=0,
-                    help="about N frames, evenly spaced (0 = all)")
+                    help="at most N frames, evenly spaced (0 = all)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args()
@@ -47,9 +47,7 @@ def main() -> None:
     body = subject.load_body()
     labels = vertex_regions(body.weights)
     kinds, _ = frame_kinds(subject, config.split)
-    paths = subject.frame_paths(config.split)
-    if args.max_frames:
-        paths = paths[::max(1, len(paths) // args.max_frames)]
+    paths = select_frames(subject.frame_paths(config.split), args.max_frames)
     rows = []
     for variant in parse_variants(args.variants):
         model = load_variant_model(args.report, subject.info.name, variant, config)

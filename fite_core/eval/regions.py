@@ -51,13 +51,15 @@ def vertex_regions(weights: np.ndarray) -> np.ndarray:
     return of_joint[np.argmax(w, axis=1)]
 
 
-def point_regions(points: np.ndarray, body_vertices: np.ndarray, body_regions: np.ndarray,
+def point_regions(points: np.ndarray, body_vertices: np.ndarray | cKDTree,
+                  body_regions: np.ndarray,
                   away: float = AWAY_DISTANCE) -> np.ndarray:
     """``[N]`` region index of ``points [N, 3]``: the region of the nearest of the posed
-    ``body_vertices [V, 3]`` (labelled ``body_regions [V]``), or :data:`AWAY`'s index beyond
-    ``away`` metres."""
-    dist, nearest = cKDTree(np.asarray(body_vertices)).query(np.asarray(points), k=1,
-                                                                workers=-1)
+    ``body_vertices [V, 3]`` (or a k-d tree of them; labelled ``body_regions [V]``), or
+    :data:`AWAY`'s index beyond ``away`` metres."""
+    tree = body_vertices if isinstance(body_vertices, cKDTree) else cKDTree(
+        np.asarray(body_vertices))
+    dist, nearest = tree.query(np.asarray(points), k=1, workers=-1)
     labels = np.asarray(body_regions)[nearest]
     return np.where(dist > away, REGION_NAMES.index(AWAY), labels)
 
@@ -80,8 +82,9 @@ def region_errors(pred_pts: np.ndarray, gt_pts: np.ndarray, body_vertices: np.nd
     d = bbox_diagonal(g) if diag is None else float(diag)
     d_pg = (cKDTree(g).query(p, k=1, workers=-1)[0] / d) ** 2 * 1e5
     d_gp = (cKDTree(p).query(g, k=1, workers=-1)[0] / d) ** 2 * 1e5
-    lab_p = point_regions(p, body_vertices, body_regions, away)
-    lab_g = point_regions(g, body_vertices, body_regions, away)
+    body = cKDTree(np.asarray(body_vertices))
+    lab_p = point_regions(p, body, body_regions, away)
+    lab_g = point_regions(g, body, body_regions, away)
     out: dict[str, dict[str, Any]] = {}
     for r, name in enumerate(REGION_NAMES):
         in_p, in_g = lab_p == r, lab_g == r
