@@ -47,9 +47,15 @@ from fite_core.avatar.model import (
 )
 from fite_core.avatar.train import finish_run, open_run, run_training
 from fite_core.data.subject import load_subject_frames, open_subject
-from fite_core.device import resolve_device
+from fite_core.device import PRECISIONS, resolve_device
 from fite_core.errors import FiteError
-from fite_core.fileio import load_config, save_config, write_text_atomic
+from fite_core.fileio import (
+    check_field_types,
+    check_fields,
+    load_config,
+    save_config,
+    write_text_atomic,
+)
 from fite_core.runs import CHECKPOINT_FILE, CONFIG_FILE, RunFolder
 
 CONFIG_NAME = "scan_avatar.toml"
@@ -89,15 +95,15 @@ class ScanAvatarConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.init not in INIT_CHOICES:
-            raise FiteError("unknown feature initialisation", field="init",
-                            expected=f"one of {list(INIT_CHOICES)}", found=repr(self.init))
-        if self.profile not in PROFILES:
-            raise FiteError("unknown profile", field="profile",
-                            expected=f"one of {list(PROFILES)}", found=repr(self.profile))
-        for key in ("points", "steps", "finetune_steps"):
-            if int(getattr(self, key)) < 0:
-                raise FiteError("must not be negative", field=key, found=str(getattr(self, key)))
+        check_field_types(self)
+        check_fields("bad scan-avatar config value", [
+            ("init", self.init in INIT_CHOICES, f"one of {list(INIT_CHOICES)}", self.init),
+            ("profile", self.profile in PROFILES, f"one of {list(PROFILES)}", self.profile),
+            *((k, getattr(self, k) >= 0, ">= 0", getattr(self, k))
+              for k in ("points", "steps", "finetune_steps")),
+            ("precision", self.precision in PRECISIONS, f"one of {list(PRECISIONS)}",
+             self.precision),
+        ])
 
 
 def resolve_prior(spec: str | Path) -> Path:

@@ -37,11 +37,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from fite_core.avatar.config import stage_one_profile
+from fite_core.avatar.config import PROFILES, stage_one_profile
 from fite_core.data.splits import SPLIT_KINDS, frame_kinds
 from fite_core.errors import FiteError
 from fite_core.eval.report import write_report
-from fite_core.fileio import read_toml, save_config
+from fite_core.fileio import check_field_types, check_fields, read_toml, save_config
 from fite_core.runs import RunFolder
 
 VARIANTS: tuple[str, ...] = ("POP+PPE", "FITE-LS", "FITE-NS", "FITE", "LBS")
@@ -83,13 +83,18 @@ class EvalConfig:
     protocols: tuple = ("point",)
 
     def __post_init__(self) -> None:
+        check_field_types(self)
         self.protocols = tuple(dict.fromkeys(("point", *self.protocols)))
-        unknown = set(self.protocols) - set(PROTOCOLS)
-        if unknown:
-            raise FiteError("unknown error protocol", field="protocol",
-                            expected=f"some of {list(PROTOCOLS)}", found=str(sorted(unknown)))
-        if int(self.seeds) < 1:
-            raise FiteError("at least one seed", field="seeds", found=str(self.seeds))
+        unknown = sorted(set(self.protocols) - set(PROTOCOLS))
+        check_fields("bad eval config value", [
+            ("profile", self.profile in PROFILES, f"one of {list(PROFILES)}", self.profile),
+            ("split", self.split in ("test", "train"), "test or train", self.split),
+            ("protocols", not unknown, f"some of {list(PROTOCOLS)}", unknown),
+            ("max_frames", self.max_frames >= 0, ">= 0", self.max_frames),
+            ("field_resolution", self.field_resolution >= 0, ">= 0", self.field_resolution),
+            ("seed", self.seed >= 0, ">= 0", self.seed),
+            ("seeds", self.seeds >= 1, "at least one seed", self.seeds),
+        ])
 
     def seed_list(self) -> list[int]:
         return [int(self.seed) + i for i in range(int(self.seeds))]

@@ -146,3 +146,15 @@ def test_the_shipped_prior_is_small_open_and_loads():
     for name in names:
         pts, _ = Avatar.load(path, subject=name).pose(np.zeros((1, 72)), np.zeros((1, 3)))
         assert np.isfinite(pts).all()
+
+
+def test_scan_avatar_config_refuses_bad_values_by_field():
+    with pytest.raises(FiteError, match="field 'init'"):
+        ScanAvatarConfig(init="zeros")
+    with pytest.raises(FiteError, match="field 'steps'.*>= 0"):
+        ScanAvatarConfig(steps=-1)
+    with pytest.raises(FiteError, match="field 'points'.*wrong type"):
+        ScanAvatarConfig(points="2000")
+    with pytest.raises(FiteError, match="field 'precision'"):
+        ScanAvatarConfig(precision="fp16")
+    assert ScanAvatarConfig(points=np.int64(500)).points == 500

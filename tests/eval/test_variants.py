@@ -68,9 +68,15 @@ def test_report_folder_refuses_other_profile(tmp_path):
         check_report_config(tmp_path, EvalConfig(profile="cpu"))
 
 
-def test_eval_config_refuses_unknown_protocols_and_no_seeds():
+def test_eval_config_refuses_bad_values_by_field():
     assert EvalConfig(protocols=("paper",)).protocols == ("point", "paper")
-    with pytest.raises(FiteError, match="unknown error protocol"):
+    with pytest.raises(FiteError, match="field 'protocols'.*poisson"):
         EvalConfig(protocols=("poisson",))
-    with pytest.raises(FiteError, match="at least one seed"):
+    with pytest.raises(FiteError, match="field 'seeds'.*at least one seed"):
         EvalConfig(seeds=0)
+    with pytest.raises(FiteError, match="field 'profile'"):
+        EvalConfig(profile="fast")
+    with pytest.raises(FiteError, match="field 'max_frames'.*wrong type"):
+        EvalConfig(max_frames="3")
+    with pytest.raises(FiteError, match="field 'split'"):
+        EvalConfig(split="val")
