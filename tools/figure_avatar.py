@@ -21,9 +21,10 @@ LIGHT = np.array([0.3, 0.5, 1.0]) / np.linalg.norm([0.3, 0.5, 1.0])
 def draw_panel(fig, rows: int, cols: int, index: int, title: str, centre: np.ndarray,
                points: np.ndarray | None = None, normals: np.ndarray | None = None,
                mesh: tuple[np.ndarray, np.ndarray] | None = None, colour: str = "gray",
-               half: float = 0.9) -> None:
-    """One front view (body Y up): shaded points ``[N, 3]`` with ``normals`` or a shaded mesh
-    ``(vertices, faces)``, around ``centre``, in subplot ``index`` of ``rows x cols``."""
+               half: float = 0.9, azim: float = -90.0) -> None:
+    """One view (body Y up; ``azim`` -90 the front, 0 the body's left side): shaded points
+    ``[N, 3]`` with ``normals`` or a shaded mesh ``(vertices, faces)``, around ``centre``, in
+    subplot ``index`` of ``rows x cols``."""
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
@@ -43,7 +44,7 @@ def draw_panel(fig, rows: int, cols: int, index: int, title: str, centre: np.nda
     ax.set_xlim(centre[0] - half, centre[0] + half)
     ax.set_ylim(-centre[2] - half, -centre[2] + half)
     ax.set_zlim(centre[1] - half, centre[1] + half)
-    ax.view_init(elev=5, azim=-90)
+    ax.view_init(elev=5, azim=azim)
     ax.set_box_aspect((1, 1, 1), zoom=1.9)
     ax.set_axis_off()
     ax.set_title(title, fontsize=9)
