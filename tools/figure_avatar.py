@@ -50,6 +50,15 @@ def draw_panel(fig, rows: int, cols: int, index: int, title: str, centre: np.nda
     ax.set_title(title, fontsize=9)
 
 
+def save_figure(fig, out: Path, dpi: int = 110, hspace: float | None = None) -> None:
+    """Close the gaps between panels, write ``fig`` to ``out`` (its folder made) and print
+    the path."""
+    fig.subplots_adjust(left=0, right=1, bottom=0, top=0.95, wspace=0, hspace=hspace)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=dpi, bbox_inches="tight")
+    print(out)
+
+
 def main() -> None:
     import matplotlib
 
@@ -88,10 +97,7 @@ def main() -> None:
                        pts[0], nrm[0])
             draw_panel(fig, rows, cols, base + 3, f"{label}: mesh", centre,
                        mesh=(mv, av.mesh_faces))
-    fig.subplots_adjust(left=0, right=1, bottom=0, top=0.95, wspace=0)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=110, bbox_inches="tight")
-    print(args.out)
+    save_figure(fig, args.out)
 
 
 if __name__ == "__main__":

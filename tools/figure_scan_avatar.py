@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from figure_avatar import draw_panel  # noqa: E402
+from figure_avatar import draw_panel, save_figure  # noqa: E402
 
 
 def main() -> None:
@@ -71,10 +71,7 @@ def main() -> None:
                    centre, pts[i], nrm[i])
         draw_panel(fig, 2, cols, cols + 4 + i, f"{args.motion} frame {f}: mesh", centre,
                    mesh=(meshes[i], av.mesh_faces))
-    fig.subplots_adjust(left=0, right=1, bottom=0, top=0.95, wspace=0, hspace=0.05)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=100, bbox_inches="tight")
-    print(args.out)
+    save_figure(fig, args.out, dpi=100, hspace=0.05)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from figure_avatar import draw_panel
+from figure_avatar import draw_panel, save_figure
 
 
 def main() -> None:
@@ -41,10 +41,7 @@ def main() -> None:
                        f"{label}, {view}" if c == 0 else
                        f"{view}, {len(tpl.mesh_vertices)} vertices", centre,
                        mesh=mesh, azim=azim)
-    fig.subplots_adjust(left=0, right=1, bottom=0, top=0.95, wspace=0)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=110, bbox_inches="tight")
-    print(args.out)
+    save_figure(fig, args.out)
 
 
 if __name__ == "__main__":
