@@ -3,12 +3,21 @@ through pymeshlab: the paper's error protocol and the import of point-only scans
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from fite_core.errors import FiteError
 
 POISSON_DEPTH = 8
 """Octree depth of the reconstruction (pymeshlab's default)."""
+
+
+def _usable_cpus() -> int:
+    """The CPU cores this process may run on (all of them where the OS cannot say)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
 
 
 def poisson_surface(points: np.ndarray, normals: np.ndarray, depth: int = POISSON_DEPTH
@@ -26,7 +35,10 @@ def poisson_surface(points: np.ndarray, normals: np.ndarray, depth: int = POISSO
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(points, np.float64),
                                v_normals_matrix=normals))
-    ms.generate_surface_reconstruction_screened_poisson(depth=int(depth), preclean=True)
+    # One thread per usable core: pymeshlab's default thread count ran 2x slower on a
+    # shared 2-core CPU, and 12 % slower on a quiet one (docs/results.md, the gown section).
+    ms.generate_surface_reconstruction_screened_poisson(
+        depth=int(depth), preclean=True, threads=_usable_cpus())
     mesh = ms.current_mesh()
     faces = np.asarray(mesh.face_matrix(), np.int64)
     if len(faces) == 0:
