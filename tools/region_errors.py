@@ -35,6 +35,8 @@ def main() -> None:
     ap.add_argument("--subject", required=True, type=Path)
     ap.add_argument("--variants", default="POP+PPE,FITE,LBS")
     ap.add_argument("--away", type=float, default=AWAY_DISTANCE)
+    ap.add_argument("--seed", type=int, default=None,
+                    help="the seed whose runs to score (default: the report's first seed)")
     ap.add_argument("--max-frames", type=int, default=0,
                     help="at most N frames, evenly spaced (0 = all)")
     ap.add_argument("--json", action="store_true")
@@ -50,7 +52,7 @@ def main() -> None:
     paths = select_frames(subject.frame_paths(config.split), args.max_frames)
     rows = []
     for variant in parse_variants(args.variants):
-        model = load_variant_model(args.report, subject.info.name, variant, config)
+        model = load_variant_model(args.report, subject.info.name, variant, config, args.seed)
         acc: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
         for p in progress(paths, f"regions {variant}", quiet=args.quiet):
             frame = subject.load_frame(p)
@@ -65,7 +67,8 @@ def main() -> None:
                     if r[side] is not None:
                         a[f"{name}/{side}"].append(r[side])
         for kind, a in sorted(acc.items()):
-            row = {"variant": variant, "split": kind, "frames": len(a["torso/share"]),
+            row = {"variant": variant, "seed": config.seed if args.seed is None else args.seed,
+                   "split": kind, "frames": len(a["torso/share"]),
                    "d_cham": float(sum(np.mean(a[f"{n}/share"]) for n in REGION_NAMES))}
             row["regions"] = {n: {
                 "share": float(np.mean(a[f"{n}/share"])),
