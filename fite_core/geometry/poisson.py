@@ -36,7 +36,7 @@ def poisson_surface(points: np.ndarray, normals: np.ndarray, depth: int = POISSO
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(points, np.float64),
                                v_normals_matrix=normals))
     # One thread per usable core: pymeshlab's default thread count ran 2x slower on a
-    # shared 2-core CPU, and 12 % slower on a quiet one (docs/results.md, the gown section).
+    # shared 2-core CPU, and 13 % slower on a quiet one (docs/results.md, the gown section).
     ms.generate_surface_reconstruction_screened_poisson(
         depth=int(depth), preclean=True, threads=_usable_cpus())
     mesh = ms.current_mesh()
