@@ -50,9 +50,10 @@ def main() -> None:
     labels = vertex_regions(body.weights)
     kinds, _ = frame_kinds(subject, config.split)
     paths = select_frames(subject.frame_paths(config.split), args.max_frames)
+    seed = config.seed if args.seed is None else args.seed
     rows = []
     for variant in parse_variants(args.variants):
-        model = load_variant_model(args.report, subject.info.name, variant, config, args.seed)
+        model = load_variant_model(args.report, subject.info.name, variant, config, seed)
         acc: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
         for p in progress(paths, f"regions {variant}", quiet=args.quiet):
             frame = subject.load_frame(p)
@@ -67,8 +68,7 @@ def main() -> None:
                     if r[side] is not None:
                         a[f"{name}/{side}"].append(r[side])
         for kind, a in sorted(acc.items()):
-            row = {"variant": variant, "seed": config.seed if args.seed is None else args.seed,
-                   "split": kind, "frames": len(a["torso/share"]),
+            row = {"variant": variant, "seed": seed, "split": kind, "frames": len(a["torso/share"]),
                    "d_cham": float(sum(np.mean(a[f"{n}/share"]) for n in REGION_NAMES))}
             row["regions"] = {n: {
                 "share": float(np.mean(a[f"{n}/share"])),
