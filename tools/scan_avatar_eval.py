@@ -9,7 +9,9 @@ training list, the first frame for K = 1) and, for each K:
    and garment (the body hidden under the cloth dropped), a PLY in metres, Y up;
 2. fits the body to them with ``fite scan fit`` (pose per scan, one shape);
 3. makes the avatar with ``fite scan avatar FIT --prior PRIOR`` (and, for K = 1, again with
-   ``--init random``: the ablation, on the same stage-one template);
+   ``--init random``: the ablation, on the same stage-one template; with ``--seeds N`` both
+   K = 1 avatars again at seeds 1..N-1 on that same template, so the spread of the feature
+   fit alone is measured beside the difference between the two initialisations);
 
 then scores every avatar on the subject's test frames, interpolation and extrapolation
 (ground-truth poses and translations, the avatar's own fitted body), against the LBS-posed
@@ -25,7 +27,8 @@ Usage::
 
     python tools/scan_avatar_eval.py --subject runs/prior/skirt --template
         runs/prior/skirt.template.npz --prior runs/prior_no_skirt --work runs/scan_eval
-        [--scans 1,3,10] [--stage fit|avatars|reference|score|all] [--write-results]
+        [--scans 1,3,10] [--seeds 1] [--stage fit|avatars|reference|score|all]
+        [--write-results]
 """
 
 from __future__ import annotations
@@ -109,17 +112,23 @@ def stage_fit(args: argparse.Namespace) -> None:
                                       "y", "--out", str(out), "--json", "--quiet"])
 
 
-def avatar_runs(args: argparse.Namespace) -> list[tuple[str, int, str]]:
-    """``(name, K, init)`` of every scan avatar."""
-    out = [(f"scans_{k}_prior", k, "prior") for k in args.scans]
+def avatar_runs(args: argparse.Namespace) -> list[tuple[str, int, str, int]]:
+    """``(name, K, init, seed)`` of every scan avatar: seed 0 for every K, and for K = 1 the
+    random ablation and both initialisations at the further ``--seeds``."""
+    out = [(f"scans_{k}_prior", k, "prior", 0) for k in args.scans]
     if 1 in args.scans:
-        out.insert(1, ("scans_1_random", 1, "random"))
+        extra = [("scans_1_random", 1, "random", 0)]
+        for seed in range(1, args.seeds):
+            extra += [(f"scans_1_{init}_seed{seed}", 1, init, seed)
+                      for init in ("prior", "random")]
+        out[1:1] = extra
     return out
 
 
 def share_template(src: Path, dst: Path) -> None:
-    """The random-initialisation ablation reuses the one-scan run's stage one (the same scan,
-    profile and seed): its template and stage-one folder, and their seconds."""
+    """The random-initialisation ablation and the further seeds reuse the seed-0 prior run's
+    stage one (the same scans and profile): its template and stage-one folder, and their
+    seconds. Only the feature initialisation and the feature fit's batches differ."""
     if not (src / "template.npz").exists() or (dst / "template.npz").exists():
         return
     dst.mkdir(parents=True, exist_ok=True)
@@ -132,13 +141,15 @@ def share_template(src: Path, dst: Path) -> None:
 
 
 def stage_avatars(args: argparse.Namespace) -> None:
-    for name, k, init in avatar_runs(args):
+    for name, k, init, seed in avatar_runs(args):
         out = args.work / name
-        if init == "random":
-            share_template(args.work / f"scans_{k}_prior", out)
+        first = args.work / f"scans_{k}_prior"
+        if out != first:
+            share_template(first, out)
         timed(args.work, name, ["scan", "avatar", str(args.work / f"fit_{k}"), "--prior",
                                 str(args.prior), "--out", str(out), "--init", init,
-                                "--profile", args.profile, "--json", "--quiet"])
+                                "--profile", args.profile, "--seed", str(seed), "--json",
+                                "--quiet"])
 
 
 def stage_reference(args: argparse.Namespace) -> None:
@@ -181,9 +192,9 @@ def stage_score(args: argparse.Namespace) -> dict:
     times = json.loads((args.work / "times.json").read_text())
     result: dict = {"subject": str(args.subject), "prior": str(args.prior),
                     "profile": args.profile, "runs": {}, "times_s": times}
-    for name, k, init in avatar_runs(args):
+    for name, k, init, seed in avatar_runs(args):
         stages = json.loads((args.work / name / "stages.json").read_text())
-        result["runs"][name] = {"scans": k, "init": init, "scores": score_run(
+        result["runs"][name] = {"scans": k, "init": init, "seed": seed, "scores": score_run(
             args.work / name, args.subject), "stages_s": stages,
             "fit_s": times.get(f"fit_{k}"), "avatar_s": times.get(name)}
     if (args.work / "from_scratch" / "checkpoint.pt").exists():
@@ -195,28 +206,41 @@ def stage_score(args: argparse.Namespace) -> dict:
     return result
 
 
+def _cell(scores: list[dict], kind: str) -> str:
+    """``d_cham / S_cos`` of one kind of test frame; ``mean ± std`` over several seeds."""
+    d = [sc[kind]["fite"]["d_cham_x1e5"] for sc in scores]
+    c = [sc[kind]["fite"]["s_cos"] for sc in scores]
+    if len(scores) == 1:
+        return f"{d[0]:.2f} / {c[0]:.3f}"
+    return (f"{np.mean(d):.2f} ± {np.std(d, ddof=1):.2f} / "
+            f"{np.mean(c):.3f} ± {np.std(c, ddof=1):.3f}")
+
+
 def table(result: dict) -> str:
+    """The markdown table: one row per (scans, init), seeds pooled (the seconds are seed
+    0's)."""
     kinds = ("interpolation", "extrapolation")
-    head = ("| | scans | " + " | ".join(f"{k} d_cham x1e5 / S_cos" for k in kinds)
-            + " | seconds: fit + stage one + features |\n|---|---:|" + "---:|" * len(kinds)
+    head = ("| | scans | seeds | " + " | ".join(f"{k} d_cham x1e5 / S_cos" for k in kinds)
+            + " | seconds: fit + stage one + features |\n|---|---:|---:|" + "---:|" * len(kinds)
             + "---:|\n")
-    lines = []
     first = next(iter(result["runs"].values()))["scores"]
     lbs = " | ".join(f"{first[k]['lbs']['d_cham_x1e5']:.2f} / {first[k]['lbs']['s_cos']:.3f}"
                      for k in kinds)
-    lines.append(f"| LBS-posed template of the one-scan avatar | 1 | {lbs} | |")
+    lines = [f"| LBS-posed template of the one-scan avatar | 1 | | {lbs} | |"]
+    groups: dict[tuple[int, str], list[dict]] = {}
     for r in result["runs"].values():
-        s = r["scores"]
-        cells = " | ".join(f"{s[k]['fite']['d_cham_x1e5']:.2f} / {s[k]['fite']['s_cos']:.3f}"
-                           for k in kinds)
+        groups.setdefault((r["scans"], r["init"]), []).append(r)
+    for (scans, init), runs in groups.items():
+        r = runs[0]
+        cells = " | ".join(_cell([x["scores"] for x in runs], k) for k in kinds)
         if "stages_s" in r:  # the random ablation's stage one is the prior run's, counted
             secs = f"{(r.get('fit_s') or 0) + sum(r['stages_s'].values()):.0f}"
         else:
             secs = f"stage two {r.get('avatar_s') or 0:.0f}"
         label = {"prior": "scan avatar, features from the prior",
                  "random": "scan avatar, random features",
-                 "trained": "from scratch on every training frame (upper reference)"}[r["init"]]
-        lines.append(f"| {label} | {r['scans']} | {cells} | {secs} |")
+                 "trained": "from scratch on every training frame (upper reference)"}[init]
+        lines.append(f"| {label} | {scans} | {len(runs)} | {cells} | {secs} |")
     return head + "\n".join(lines) + "\n"
 
 
@@ -239,6 +263,8 @@ def main() -> None:
     p.add_argument("--prior", type=Path, required=True)
     p.add_argument("--work", type=Path, required=True)
     p.add_argument("--scans", default="1,3,10")
+    p.add_argument("--seeds", type=int, default=1,
+                   help="seeds of the one-scan prior / random pair (on one stage-one template)")
     p.add_argument("--profile", default="draft",
                    help="stage two of the avatars and the reference; stage one: cpu")
     p.add_argument("--stage", default="all",
