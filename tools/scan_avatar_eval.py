@@ -272,6 +272,8 @@ def main() -> None:
     p.add_argument("--write-results", action="store_true")
     args = p.parse_args()
     args.scans = [int(s) for s in args.scans.split(",")]
+    if args.seeds < 1:
+        p.error(f"--seeds must be at least 1, got {args.seeds}")
     args.work.mkdir(parents=True, exist_ok=True)
     if args.stage in ("fit", "all"):
         stage_fit(args)
