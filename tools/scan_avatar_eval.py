@@ -11,7 +11,9 @@ training list, the first frame for K = 1) and, for each K:
 3. makes the avatar with ``fite scan avatar FIT --prior PRIOR`` (and, for K = 1, again with
    ``--init random``: the ablation, on the same stage-one template; with ``--seeds N`` both
    K = 1 avatars again at seeds 1..N-1 on that same template, so the spread of the feature
-   fit alone is measured beside the difference between the two initialisations);
+   fit alone is measured beside the difference between the two initialisations; with
+   ``--stage-one-seeds N`` the pair again at seeds 1..N-1 of the whole path, each on its own
+   stage one trained at that seed, so the spread of stage one is measured too);
 
 then scores every avatar on the subject's test frames, interpolation and extrapolation
 (ground-truth poses and translations, the avatar's own fitted body), against the LBS-posed
@@ -27,13 +29,14 @@ Usage::
 
     python tools/scan_avatar_eval.py --subject runs/prior/skirt --template
         runs/prior/skirt.template.npz --prior runs/prior_no_skirt --work runs/scan_eval
-        [--scans 1,3,10] [--seeds 1] [--stage fit|avatars|reference|score|all]
+        [--scans 1,3,10] [--seeds 1] [--stage-one-seeds 1] [--stage fit|avatars|reference|score|all]
         [--write-results]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shutil
@@ -112,15 +115,36 @@ def stage_fit(args: argparse.Namespace) -> None:
                                       "y", "--out", str(out), "--json", "--quiet"])
 
 
-def avatar_runs(args: argparse.Namespace) -> list[tuple[str, int, str, int]]:
-    """``(name, K, init, seed)`` of every scan avatar: seed 0 for every K, and for K = 1 the
-    random ablation and both initialisations at the further ``--seeds``."""
-    out = [(f"scans_{k}_prior", k, "prior", 0) for k in args.scans]
+@dataclasses.dataclass(frozen=True)
+class AvatarRun:
+    """One scan avatar of the evaluation: its folder ``name`` under the work folder, from
+    ``scans`` scans, features from ``init``, fit at ``seed``; ``stage_one`` is the seed of its
+    stage one, whose template it shares with the run ``template_of`` (itself where empty)."""
+
+    name: str
+    scans: int
+    init: str
+    seed: int
+    stage_one: int = 0
+    template_of: str = ""
+
+
+def avatar_runs(args: argparse.Namespace) -> list[AvatarRun]:
+    """Every scan avatar: the prior one for every K; for K = 1 also the random ablation on
+    the same template, both initialisations at the further ``--seeds`` on that template, and
+    both again on the templates of the further ``--stage-one-seeds`` (each seed of the whole
+    path: stage one and the feature fit)."""
+    out = [AvatarRun(f"scans_{k}_prior", k, "prior", 0) for k in args.scans]
     if 1 in args.scans:
-        extra = [("scans_1_random", 1, "random", 0)]
+        first = "scans_1_prior"
+        extra = [AvatarRun("scans_1_random", 1, "random", 0, 0, first)]
         for seed in range(1, args.seeds):
-            extra += [(f"scans_1_{init}_seed{seed}", 1, init, seed)
+            extra += [AvatarRun(f"scans_1_{init}_seed{seed}", 1, init, seed, 0, first)
                       for init in ("prior", "random")]
+        for seed in range(1, args.stage_one_seeds):
+            own = f"scans_1_prior_s{seed}"
+            extra += [AvatarRun(own, 1, "prior", seed, seed),
+                      AvatarRun(f"scans_1_random_s{seed}", 1, "random", seed, seed, own)]
         out[1:1] = extra
     return out
 
@@ -141,15 +165,14 @@ def share_template(src: Path, dst: Path) -> None:
 
 
 def stage_avatars(args: argparse.Namespace) -> None:
-    for name, k, init, seed in avatar_runs(args):
-        out = args.work / name
-        first = args.work / f"scans_{k}_prior"
-        if out != first:
-            share_template(first, out)
-        timed(args.work, name, ["scan", "avatar", str(args.work / f"fit_{k}"), "--prior",
-                                str(args.prior), "--out", str(out), "--init", init,
-                                "--profile", args.profile, "--seed", str(seed), "--json",
-                                "--quiet"])
+    for r in avatar_runs(args):
+        out = args.work / r.name
+        if r.template_of:
+            share_template(args.work / r.template_of, out)
+        timed(args.work, r.name, ["scan", "avatar", str(args.work / f"fit_{r.scans}"),
+                                  "--prior", str(args.prior), "--out", str(out), "--init",
+                                  r.init, "--profile", args.profile, "--seed", str(r.seed),
+                                  "--json", "--quiet"])
 
 
 def stage_reference(args: argparse.Namespace) -> None:
@@ -192,11 +215,13 @@ def stage_score(args: argparse.Namespace) -> dict:
     times = json.loads((args.work / "times.json").read_text())
     result: dict = {"subject": str(args.subject), "prior": str(args.prior),
                     "profile": args.profile, "runs": {}, "times_s": times}
-    for name, k, init, seed in avatar_runs(args):
-        stages = json.loads((args.work / name / "stages.json").read_text())
-        result["runs"][name] = {"scans": k, "init": init, "seed": seed, "scores": score_run(
-            args.work / name, args.subject), "stages_s": stages,
-            "fit_s": times.get(f"fit_{k}"), "avatar_s": times.get(name)}
+    for r in avatar_runs(args):
+        stages = json.loads((args.work / r.name / "stages.json").read_text())
+        result["runs"][r.name] = {"scans": r.scans, "init": r.init, "seed": r.seed,
+                                  "stage_one_seed": r.stage_one, "scores": score_run(
+                                      args.work / r.name, args.subject), "stages_s": stages,
+                                  "fit_s": times.get(f"fit_{r.scans}"),
+                                  "avatar_s": times.get(r.name)}
     if (args.work / "from_scratch" / "checkpoint.pt").exists():
         result["runs"]["from_scratch"] = {"scans": len(open_subject(args.subject).frame_paths(
             "train")), "init": "trained", "scores": score_run(args.work / "from_scratch",
@@ -206,41 +231,78 @@ def stage_score(args: argparse.Namespace) -> dict:
     return result
 
 
-def _cell(scores: list[dict], kind: str) -> str:
-    """``d_cham / S_cos`` of one kind of test frame; ``mean ± std`` over several seeds."""
-    d = [sc[kind]["fite"]["d_cham_x1e5"] for sc in scores]
-    c = [sc[kind]["fite"]["s_cos"] for sc in scores]
+def _cell(scores: list[dict], kind: str, key: str = "fite") -> str:
+    """``d_cham / S_cos`` of one kind of test frame for ``key`` (``fite`` or ``lbs``);
+    ``mean ± std`` over several seeds."""
+    d = [sc[kind][key]["d_cham_x1e5"] for sc in scores]
+    c = [sc[kind][key]["s_cos"] for sc in scores]
     if len(scores) == 1:
         return f"{d[0]:.2f} / {c[0]:.3f}"
     return (f"{np.mean(d):.2f} ± {np.std(d, ddof=1):.2f} / "
             f"{np.mean(c):.3f} ± {np.std(c, ddof=1):.3f}")
 
 
+KINDS = ("interpolation", "extrapolation")
+LABELS = {"prior": "scan avatar, features from the prior",
+          "random": "scan avatar, random features",
+          "trained": "from scratch on every training frame (upper reference)"}
+
+
 def table(result: dict) -> str:
-    """The markdown table: one row per (scans, init), seeds pooled (the seconds are seed
-    0's)."""
-    kinds = ("interpolation", "extrapolation")
-    head = ("| | scans | seeds | " + " | ".join(f"{k} d_cham x1e5 / S_cos" for k in kinds)
-            + " | seconds: fit + stage one + features |\n|---|---:|---:|" + "---:|" * len(kinds)
+    """The markdown table of the runs on the seed-0 stage one: one row per (scans, init),
+    feature-fit seeds pooled (the seconds are seed 0's); then, where there are further
+    stage-one seeds, :func:`stage_one_table`."""
+    head = ("| | scans | seeds | " + " | ".join(f"{k} d_cham x1e5 / S_cos" for k in KINDS)
+            + " | seconds: fit + stage one + features |\n|---|---:|---:|" + "---:|" * len(KINDS)
             + "---:|\n")
     first = next(iter(result["runs"].values()))["scores"]
-    lbs = " | ".join(f"{first[k]['lbs']['d_cham_x1e5']:.2f} / {first[k]['lbs']['s_cos']:.3f}"
-                     for k in kinds)
+    lbs = " | ".join(_cell([first], k, "lbs") for k in KINDS)
     lines = [f"| LBS-posed template of the one-scan avatar | 1 | | {lbs} | |"]
     groups: dict[tuple[int, str], list[dict]] = {}
     for r in result["runs"].values():
-        groups.setdefault((r["scans"], r["init"]), []).append(r)
+        if not r.get("stage_one_seed"):
+            groups.setdefault((r["scans"], r["init"]), []).append(r)
     for (scans, init), runs in groups.items():
         r = runs[0]
-        cells = " | ".join(_cell([x["scores"] for x in runs], k) for k in kinds)
+        cells = " | ".join(_cell([x["scores"] for x in runs], k) for k in KINDS)
         if "stages_s" in r:  # the random ablation's stage one is the prior run's, counted
             secs = f"{(r.get('fit_s') or 0) + sum(r['stages_s'].values()):.0f}"
         else:
             secs = f"stage two {r.get('avatar_s') or 0:.0f}"
-        label = {"prior": "scan avatar, features from the prior",
-                 "random": "scan avatar, random features",
-                 "trained": "from scratch on every training frame (upper reference)"}[init]
-        lines.append(f"| {label} | {scans} | {len(runs)} | {cells} | {secs} |")
+        lines.append(f"| {LABELS[init]} | {scans} | {len(runs)} | {cells} | {secs} |")
+    out = head + "\n".join(lines) + "\n"
+    if any(r.get("stage_one_seed") for r in result["runs"].values()):
+        out += "\n" + stage_one_table(result)
+    return out
+
+
+def stage_one_table(result: dict) -> str:
+    """The one-scan avatars over the seeds of the whole path (each its own stage one and
+    feature fit at that seed): the LBS-posed template, both initialisations, and how far
+    below its own template's d_cham each avatar lands (per seed, then mean ± std)."""
+    by: dict[str, dict[int, dict]] = {}
+    for r in result["runs"].values():
+        if r["scans"] == 1 and r["init"] in ("prior", "random") and \
+                r["seed"] == r.get("stage_one_seed", 0):
+            by.setdefault(r["init"], {})[r.get("stage_one_seed", 0)] = r["scores"]
+    seeds = sorted(by["prior"])
+    head = ("| one scan, whole path | stage-one seeds | " + " | ".join(
+        f"{k} d_cham x1e5 / S_cos | {k} d_cham below the template" for k in KINDS)
+        + " |\n|---|---:|" + "---:|---:|" * len(KINDS) + "\n")
+
+    def below(scores: list[dict], kind: str) -> str:
+        pct = [100 * (1 - sc[kind]["fite"]["d_cham_x1e5"] / sc[kind]["lbs"]["d_cham_x1e5"])
+               for sc in scores]
+        return (f"{pct[0]:.0f} %" if len(pct) == 1 else
+                f"{np.mean(pct):.0f} ± {np.std(pct, ddof=1):.0f} %")
+
+    prior = [by["prior"][s] for s in seeds]
+    lines = ["| LBS-posed template | " + f"{len(seeds)} | " + " | ".join(
+        f"{_cell(prior, k, 'lbs')} | " for k in KINDS) + " |"]
+    for init, runs in by.items():
+        scores = [runs[s] for s in sorted(runs)]
+        lines.append(f"| {LABELS[init]} | {len(scores)} | " + " | ".join(
+            f"{_cell(scores, k)} | {below(scores, k)}" for k in KINDS) + " |")
     return head + "\n".join(lines) + "\n"
 
 
@@ -265,6 +327,9 @@ def main() -> None:
     p.add_argument("--scans", default="1,3,10")
     p.add_argument("--seeds", type=int, default=1,
                    help="seeds of the one-scan prior / random pair (on one stage-one template)")
+    p.add_argument("--stage-one-seeds", type=int, default=1,
+                   help="seeds of the whole one-scan path (stage one and the feature fit), "
+                        "each pair on its own stage-one template")
     p.add_argument("--profile", default="draft",
                    help="stage two of the avatars and the reference; stage one: cpu")
     p.add_argument("--stage", default="all",
@@ -272,8 +337,9 @@ def main() -> None:
     p.add_argument("--write-results", action="store_true")
     args = p.parse_args()
     args.scans = [int(s) for s in args.scans.split(",")]
-    if args.seeds < 1:
-        p.error(f"--seeds must be at least 1, got {args.seeds}")
+    for flag in ("seeds", "stage_one_seeds"):
+        if getattr(args, flag) < 1:
+            p.error(f"--{flag.replace('_', '-')} must be at least 1, got {getattr(args, flag)}")
     args.work.mkdir(parents=True, exist_ok=True)
     if args.stage in ("fit", "all"):
         stage_fit(args)
