@@ -19,7 +19,9 @@ then scores every avatar on the subject's test frames, interpolation and extrapo
 (ground-truth poses and translations, the avatar's own fitted body), against the LBS-posed
 template of the same run and against a stage-two model trained from scratch on all the
 subject's training frames with its own stage-one template (the upper reference,
-``fite avatar train``). d_cham x1e5 and S_cos as in ``docs/design.md`` §9.
+``fite avatar train``), and beside the floor of a model of as many points (as many points
+evenly spaced on each test scan's own surface, :func:`score_floor`). d_cham x1e5 and S_cos
+as in ``docs/design.md`` §9.
 
 Every step is a command whose output is reused when present, so the script resumes. Results:
 ``WORK/scan_avatar.json``; ``--write-results`` puts the table into ``docs/results.md``
@@ -211,6 +213,30 @@ def score_run(run_dir: Path, subject: Path) -> dict:
     return out
 
 
+def score_floor(subject: Path, points: int) -> dict:
+    """The sampling floor of a ``points``-point model: that many points evenly spaced
+    (trimesh's Poisson-disk sampling, seed 0) on each test scan's own outer surface, scored
+    against the scan's points like a model's (d_cham x1e5 and S_cos per kind of test frame).
+    A model of that many points, however good, lands near it."""
+    import trimesh
+
+    from fite_core.eval.metrics import point_metrics
+
+    subj = open_subject(subject)
+    kinds, _ = frame_kinds(subj, "test")
+    rows: dict[str, list[dict]] = {}
+    for path in subj.frame_paths("test"):
+        f = subj.load_frame(path)
+        v, faces = np.asarray(f.scan_v), np.asarray(f.scan_f)
+        mesh = trimesh.Trimesh(v, faces[outer_faces(v, faces)], process=False)
+        pts, face = trimesh.sample.sample_surface_even(mesh, points, seed=0)
+        rows.setdefault(kinds[path.stem], []).append(
+            point_metrics(pts, mesh.face_normals[face], f.scan_pc, f.scan_n))
+    return {kind: {"d_cham_x1e5": float(np.mean([m["d_cham"] for m in ms]) * 1e5),
+                   "s_cos": float(np.mean([m["s_cos"] for m in ms])), "frames": len(ms),
+                   "points": points} for kind, ms in rows.items()}
+
+
 def stage_score(args: argparse.Namespace) -> dict:
     times = json.loads((args.work / "times.json").read_text())
     result: dict = {"subject": str(args.subject), "prior": str(args.prior),
@@ -227,6 +253,9 @@ def stage_score(args: argparse.Namespace) -> dict:
             "train")), "init": "trained", "scores": score_run(args.work / "from_scratch",
                                                               args.subject),
             "avatar_s": times.get("from_scratch")}
+    first = args.work / avatar_runs(args)[0].name
+    points = len(load_npz(first / "template.npz")["points"])
+    result["floor"] = score_floor(args.subject, points)
     write_text_atomic(args.work / "scan_avatar.json", json.dumps(result, indent=1) + "\n")
     return result
 
@@ -258,6 +287,13 @@ def table(result: dict) -> str:
     first = next(iter(result["runs"].values()))["scores"]
     lbs = " | ".join(_cell([first], k, "lbs") for k in KINDS)
     lines = [f"| LBS-posed template of the one-scan avatar | 1 | | {lbs} | |"]
+    if "floor" in result:
+        floor = result["floor"]
+        n = next(iter(floor.values()))["points"]
+        cells = " | ".join(f"{floor[k]['d_cham_x1e5']:.2f} / {floor[k]['s_cos']:.3f}"
+                           for k in KINDS)
+        lines.append(f"| {n:,} points evenly on each test scan (an {n:,}-point model's floor) "
+                     f"| | | {cells} | |".replace(",", " "))
     groups: dict[tuple[int, str], list[dict]] = {}
     for r in result["runs"].values():
         if not r.get("stage_one_seed"):
