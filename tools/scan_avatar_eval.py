@@ -292,8 +292,8 @@ def table(result: dict) -> str:
         n = next(iter(floor.values()))["points"]
         cells = " | ".join(f"{floor[k]['d_cham_x1e5']:.2f} / {floor[k]['s_cos']:.3f}"
                            for k in KINDS)
-        lines.append(f"| {n:,} points evenly on each test scan (an {n:,}-point model's floor) "
-                     f"| | | {cells} | |".replace(",", " "))
+        lines.append(f"| {n:,} points evenly on each test scan (the floor of a model of as "
+                     f"many points) | | | {cells} | |".replace(",", " "))
     groups: dict[tuple[int, str], list[dict]] = {}
     for r in result["runs"].values():
         if not r.get("stage_one_seed"):
