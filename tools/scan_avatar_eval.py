@@ -289,11 +289,11 @@ def table(result: dict) -> str:
     lines = [f"| LBS-posed template of the one-scan avatar | 1 | | {lbs} | |"]
     if "floor" in result:
         floor = result["floor"]
-        n = next(iter(floor.values()))["points"]
+        n = f"{next(iter(floor.values()))['points']:,}".replace(",", " ")
         cells = " | ".join(f"{floor[k]['d_cham_x1e5']:.2f} / {floor[k]['s_cos']:.3f}"
                            for k in KINDS)
-        lines.append(f"| {n:,} points evenly on each test scan (the floor of a model of as "
-                     f"many points) | | | {cells} | |".replace(",", " "))
+        lines.append(f"| {n} points evenly on each test scan (the floor of a model of as many "
+                     f"points) | | | {cells} | |")
     groups: dict[tuple[int, str], list[dict]] = {}
     for r in result["runs"].values():
         if not r.get("stage_one_seed"):
