@@ -94,7 +94,7 @@ def save_blend(path: Path) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG,
+    p = argparse.ArgumentParser(prog=PROG, allow_abbrev=False,
                                 description="Build (and render) a FITE avatar scene headless.")
     p.add_argument("--avatar", required=True, help="stage-two run folder")
     p.add_argument("--motion", required=True,

@@ -12,6 +12,7 @@ import importlib
 import importlib.util
 import sys
 from importlib.metadata import entry_points
+from typing import Any
 
 from fite_core.errors import FiteError
 
@@ -22,8 +23,18 @@ COMMAND_MODULES: tuple[str, ...] = (
 )
 
 
+class FullNameParser(argparse.ArgumentParser):
+    """An argument parser that takes options by their full names only. Its subcommands'
+    parsers are of the same class. With argparse's default abbreviations, ``fite eval --seed
+    1`` was read as ``--seeds 1`` without a word, because ``fite eval`` has no ``--seed``."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = FullNameParser(
         prog="fite",
         description="FITE: implicit templates for point-based clothed human avatars.",
     )

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from tests.helpers import cli_error, toy_body, write_amass_npz, write_body_npz
 
@@ -73,3 +74,19 @@ def test_real_process_exit_code(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [proc.stderr.strip()]
     assert proc.stderr.startswith(f"fite: error: {bad}: not an .npz archive")
+
+
+def test_options_only_by_full_name(capsys):
+    """An abbreviated option is refused by name, never read as a longer one: ``fite eval`` has
+    ``--seeds`` and no ``--seed``, and argparse's default read ``--seed 1`` as ``--seeds 1``.
+    The same holds in a nested subcommand's parser."""
+    from fite_core.cli import main
+
+    for argv, bad in (
+            (["eval", "--subjects", "s", "--out", "o", "--seed", "1"], "--seed 1"),
+            (["avatar", "train", "--subjects", "s", "--template", "t", "--out", "o",
+              "--prec", "fp32"], "--prec fp32")):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        assert f"unrecognized arguments: {bad}" in capsys.readouterr().err
