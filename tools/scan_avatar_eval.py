@@ -45,7 +45,9 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -185,32 +187,41 @@ def stage_reference(args: argparse.Namespace) -> None:
                                       "--quiet", "--json"])
 
 
-def score_run(run_dir: Path, subject: Path) -> dict:
-    """Point metrics per kind of test frame for FITE and the run's LBS-posed template."""
-    import torch
-
-    from fite_core.avatar.model import Avatar
+def score_test_frames(subject: Path, predict: Callable[[Any], dict[str, tuple]]) -> dict:
+    """Point metrics per kind of test frame: ``predict(frame)`` gives ``{key: (points [N,3],
+    normals [N,3])}``; returns ``{kind: {key: {"d_cham_x1e5", "s_cos", "frames"}}}``, the
+    means over the kind's frames."""
     from fite_core.eval.metrics import point_metrics
 
-    torch.set_num_threads(max(1, os.cpu_count() or 1))
-    av = Avatar.load(run_dir)
     subj = open_subject(subject)
     kinds, _ = frame_kinds(subj, "test")
     rows: dict[str, dict[str, list]] = {}
     for path in subj.frame_paths("test"):
         f = subj.load_frame(path)
+        for key, (p, n) in predict(f).items():
+            m = point_metrics(p, n, f.scan_pc, f.scan_n)
+            rows.setdefault(kinds[path.stem], {}).setdefault(key, []).append(m)
+    return {kind: {key: {"d_cham_x1e5": float(np.mean([m["d_cham"] for m in ms]) * 1e5),
+                         "s_cos": float(np.mean([m["s_cos"] for m in ms])),
+                         "frames": len(ms)} for key, ms in by.items()}
+            for kind, by in rows.items()}
+
+
+def score_run(run_dir: Path, subject: Path) -> dict:
+    """Point metrics per kind of test frame for FITE and the run's LBS-posed template."""
+    import torch
+
+    from fite_core.avatar.model import Avatar
+
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    av = Avatar.load(run_dir)
+
+    def predict(f: Any) -> dict[str, tuple]:
         pts, nrm = av.pose(f.pose[None], f.transl[None])
         bp, bn = av.pose_template(f.pose[None], f.transl[None])
-        kind = kinds[path.stem]
-        for key, (p, n) in (("fite", (pts[0], nrm[0])), ("lbs", (bp[0], bn[0]))):
-            m = point_metrics(p, n, f.scan_pc, f.scan_n)
-            rows.setdefault(kind, {}).setdefault(key, []).append(m)
-    out = {}
-    for kind, by in rows.items():
-        out[kind] = {key: {"d_cham_x1e5": float(np.mean([m["d_cham"] for m in ms]) * 1e5),
-                           "s_cos": float(np.mean([m["s_cos"] for m in ms])),
-                           "frames": len(ms)} for key, ms in by.items()}
-    return out
+        return {"fite": (pts[0], nrm[0]), "lbs": (bp[0], bn[0])}
+
+    return score_test_frames(subject, predict)
 
 
 def score_floor(subject: Path, points: int) -> dict:
@@ -220,21 +231,14 @@ def score_floor(subject: Path, points: int) -> dict:
     A model of that many points, however good, lands near it."""
     import trimesh
 
-    from fite_core.eval.metrics import point_metrics
-
-    subj = open_subject(subject)
-    kinds, _ = frame_kinds(subj, "test")
-    rows: dict[str, list[dict]] = {}
-    for path in subj.frame_paths("test"):
-        f = subj.load_frame(path)
+    def predict(f: Any) -> dict[str, tuple]:
         v, faces = np.asarray(f.scan_v), np.asarray(f.scan_f)
         mesh = trimesh.Trimesh(v, faces[outer_faces(v, faces)], process=False)
         pts, face = trimesh.sample.sample_surface_even(mesh, points, seed=0)
-        rows.setdefault(kinds[path.stem], []).append(
-            point_metrics(pts, mesh.face_normals[face], f.scan_pc, f.scan_n))
-    return {kind: {"d_cham_x1e5": float(np.mean([m["d_cham"] for m in ms]) * 1e5),
-                   "s_cos": float(np.mean([m["s_cos"] for m in ms])), "frames": len(ms),
-                   "points": points} for kind, ms in rows.items()}
+        return {"floor": (pts, mesh.face_normals[face])}
+
+    return {kind: {**by["floor"], "points": points}
+            for kind, by in score_test_frames(subject, predict).items()}
 
 
 def stage_score(args: argparse.Namespace) -> dict:
@@ -260,13 +264,17 @@ def stage_score(args: argparse.Namespace) -> dict:
     return result
 
 
+def _pair(d_cham: float, s_cos: float) -> str:
+    return f"{d_cham:.2f} / {s_cos:.3f}"
+
+
 def _cell(scores: list[dict], kind: str, key: str = "fite") -> str:
     """``d_cham / S_cos`` of one kind of test frame for ``key`` (``fite`` or ``lbs``);
     ``mean ± std`` over several seeds."""
     d = [sc[kind][key]["d_cham_x1e5"] for sc in scores]
     c = [sc[kind][key]["s_cos"] for sc in scores]
     if len(scores) == 1:
-        return f"{d[0]:.2f} / {c[0]:.3f}"
+        return _pair(d[0], c[0])
     return (f"{np.mean(d):.2f} ± {np.std(d, ddof=1):.2f} / "
             f"{np.mean(c):.3f} ± {np.std(c, ddof=1):.3f}")
 
@@ -290,8 +298,7 @@ def table(result: dict) -> str:
     if "floor" in result:
         floor = result["floor"]
         n = f"{next(iter(floor.values()))['points']:,}".replace(",", " ")
-        cells = " | ".join(f"{floor[k]['d_cham_x1e5']:.2f} / {floor[k]['s_cos']:.3f}"
-                           for k in KINDS)
+        cells = " | ".join(_pair(floor[k]["d_cham_x1e5"], floor[k]["s_cos"]) for k in KINDS)
         lines.append(f"| {n} points evenly on each test scan (the floor of a model of as many "
                      f"points) | | | {cells} | |")
     groups: dict[tuple[int, str], list[dict]] = {}
