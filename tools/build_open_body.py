@@ -655,7 +655,7 @@ def render_preview(body: BodyModel, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], allow_abbrev=False)
     src = parser.add_mutually_exclusive_group()
     src.add_argument("--wheel", type=Path, help=f"a local anny-{ANNY_VERSION} wheel")
     src.add_argument("--data", type=Path, help="an unpacked anny/data/mpfb2 folder")

@@ -57,7 +57,7 @@ def train(work: Path, name: str, ranks: int, threads: int, subject: Path, tpl: P
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--ranks", type=int, default=2)
     ap.add_argument("--work", type=Path, default=None)

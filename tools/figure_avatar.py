@@ -68,7 +68,7 @@ def main() -> None:
     from fite_core.avatar.model import Avatar
     from fite_core.data.subject import load_subject_frames
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--avatar", required=True,
                     help="avatar run folder(s), comma-separated: one row each")
     ap.add_argument("--labels", default="", help="row labels, comma-separated")

@@ -34,7 +34,7 @@ def main() -> None:
     from fite_core.geometry.ply import read_ply
     from fite_core.motion.files import load_motion
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--fit", required=True, type=Path, help="a fite scan fit folder")
     ap.add_argument("--avatar", required=True, type=Path, help="its fite scan avatar run")
     ap.add_argument("--motion", default="kick")

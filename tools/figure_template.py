@@ -23,7 +23,7 @@ def main() -> None:
 
     from fite_core.template.package import ClothedTemplate
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--template", required=True,
                     help="template .npz file(s), comma-separated: one row each")
     ap.add_argument("--labels", default="", help="row labels, comma-separated")

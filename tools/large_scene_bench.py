@@ -40,7 +40,7 @@ def rss_mb() -> float:
 
 def main() -> int:
     sys.path.insert(0, str(ROOT))
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--avatar", default=None, help="stage-two run (default: the shipped one)")
     ap.add_argument("--points", type=int, default=50_000)
     ap.add_argument("--frames", type=int, default=40, help="frames of the dense cases")

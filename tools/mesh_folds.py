@@ -25,7 +25,7 @@ def main() -> None:
     from fite_core.eval.metrics import flipped_area_fraction
     from fite_core.motion.files import load_motion
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--avatar", required=True, help="run folders, comma-separated")
     ap.add_argument("--motions", default="twist,lunge,kick,arm_raise",
                     help="motion files or built-in names, comma-separated")

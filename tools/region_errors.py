@@ -30,7 +30,7 @@ def main() -> None:
     from fite_core.fileio import config_from_dict, read_toml
     from fite_core.progress import progress
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--report", required=True, type=Path, help="a `fite eval --out` folder")
     ap.add_argument("--subject", required=True, type=Path)
     ap.add_argument("--variants", default="POP+PPE,FITE,LBS")

@@ -361,7 +361,7 @@ def write_results(text: str) -> None:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], allow_abbrev=False)
     p.add_argument("--subject", type=Path, required=True)
     p.add_argument("--template", type=Path, required=True,
                    help="the subject's own stage-one template (for the upper reference)")
