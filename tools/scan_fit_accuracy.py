@@ -11,15 +11,18 @@ each turned by a different yaw about the up axis:
   open mesh, written in centimetres with Z up as an OBJ.
 
 Every scan is fitted alone through the command line (``fite scan fit SCAN --json``), and the
-fit is compared with the truth (:func:`fite_core.eval.fitting.fit_errors`). One JSON line per
-fit goes to ``WORK/accuracy.jsonl``; the markdown table (means per outfit, and every row) to
-stdout, or into ``docs/results.md`` between its scan-fit markers with ``--write-results``;
-``--picture`` draws three scans with their fits.
+fit is compared with the truth (:func:`fite_core.eval.fitting.fit_errors`). ``--jobs N`` runs N
+fits (and simulations) side by side, each on its share of the cores; every row records it,
+since a fit's seconds depend on it. One JSON line per fit goes to ``WORK/accuracy.jsonl`` as it
+finishes; a rerun in the same ``WORK`` keeps the rows there and fits only the missing scans
+(``--refit`` fits every scan again). The markdown table (means per outfit, and every row)
+goes to stdout, or into ``docs/results.md`` between its scan-fit markers with
+``--write-results``; ``--picture`` draws three scans with their fits.
 
 Usage::
 
     python tools/scan_fit_accuracy.py --work /tmp/scanfit [--outfits bare,tight,dress]
-        [--write-results] [--picture docs/images/scan_fit.png]
+        [--jobs 2] [--refit] [--write-results] [--picture docs/images/scan_fit.png]
 """
 
 from __future__ import annotations
@@ -29,6 +32,9 @@ import json
 import os
 import subprocess
 import sys
+import threading
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -65,10 +71,12 @@ MARK_END = "<!-- scan-fit-accuracy:end -->"
 TARGETS = {"bare": (0.015, 0.02), "tight": (0.015, 0.02), "dress": (0.03, 0.04)}
 
 
-def fite(*args: str) -> str:
-    """Run the ``fite`` command line; its stdout (stderr passes through to a log)."""
+def fite(*args: str, threads: int | None = None) -> str:
+    """Run the ``fite`` command line (on ``threads`` CPU threads, when given); its stdout."""
     cmd = [sys.executable, "-m", "fite_core.cli", *args]
     env = dict(os.environ, PYTHONPATH=str(REPO))
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
     res = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if res.returncode != 0:
         raise SystemExit(f"failed: {' '.join(cmd)}\n{res.stderr[-3000:]}")
@@ -100,14 +108,15 @@ def bare_scans(work: Path, shape_name: str, body: BodyModel) -> list[dict]:
     return rows
 
 
-def clothed_scans(work: Path, shape_name: str, shape: str, outfit: str) -> list[dict]:
+def clothed_scans(work: Path, shape_name: str, shape: str, outfit: str,
+                  threads: int | None = None) -> list[dict]:
     subject = work / "subjects" / f"{outfit}_{shape_name}"
     if not (subject / "subject.toml").exists():
         args = ["synth", "--outfit", outfit, "--motions", ",".join(POSES), "--frames",
                 str(FRAMES), "--holdout-motions", "", "--out", str(subject), "--quiet"]
         if shape:
             args += ["--shape", shape]
-        fite(*args)
+        fite(*args, threads=threads)
     sub = open_subject(subject)
     body = sub.load_body()
     rows = []
@@ -132,10 +141,11 @@ def clothed_scans(work: Path, shape_name: str, shape: str, outfit: str) -> list[
     return rows
 
 
-def fit_row(work: Path, row: dict, open_body: BodyModel, true_body: BodyModel) -> dict:
+def fit_row(work: Path, row: dict, open_body: BodyModel, true_body: BodyModel,
+            jobs: int = 1) -> dict:
     out = work / "fits" / Path(row["scan"]).stem
     info = json.loads(fite("scan", "fit", row["scan"], "--out", str(out), "--json",
-                           "--quiet"))
+                           "--quiet", threads=threads_per_job(jobs)))
     fit = load_npz(out / "fit.npz")
     fitted = open_subject(out).load_body() if (out / "subject.toml").exists() else \
         open_body.shaped(fit["shape"]).scaled(float(fit["scale"]))
@@ -148,7 +158,20 @@ def fit_row(work: Path, row: dict, open_body: BodyModel, true_body: BodyModel) -
             "height_err_cm": round(100 * err["height_m"], 2),
             "mean_scan_to_body_cm": round(100 * info["per_scan"][0]["mean_scan_to_body_m"], 2),
             "inside_fraction": info["per_scan"][0]["inside_fraction"],
-            "start": info["per_scan"][0]["start"], "fit_s": info["fit_s"], "out": str(out)}
+            "start": info["per_scan"][0]["start"], "fit_s": info["fit_s"], "jobs": jobs,
+            "out": str(out)}
+
+
+def threads_per_job(jobs: int) -> int:
+    """CPU threads for each of ``jobs`` runs side by side: an equal share of the cores."""
+    return max(1, (os.cpu_count() or 1) // jobs)
+
+
+def side_by_side(tasks: list[Callable[[], dict | list[dict]]], jobs: int) -> list:
+    """The tasks' results in the tasks' order, ``jobs`` of them running at a time (each task
+    waits on a subprocess, so threads are enough)."""
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        return [f.result() for f in [pool.submit(t) for t in tasks]]
 
 
 def table(rows: list[dict]) -> str:
@@ -221,35 +244,55 @@ def picture(rows: list[dict], path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], allow_abbrev=False)
     parser.add_argument("--work", type=Path, required=True)
     parser.add_argument("--outfits", default="bare,tight,dress")
     parser.add_argument("--shapes", default=",".join(SHAPES))
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="fits (and simulations) side by side (default 1)")
+    parser.add_argument("--refit", action="store_true",
+                        help="fit every scan again, not only those missing from the log")
     parser.add_argument("--write-results", action="store_true")
     parser.add_argument("--picture", type=Path, default=None)
     args = parser.parse_args(argv)
+    if args.jobs < 1:
+        parser.error(f"--jobs must be >= 1, not {args.jobs}")
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
     open_body = load_body("open")
-    rows_in: list[dict] = []
+    threads = threads_per_job(args.jobs)
+    groups: list[Callable[[], list[dict]]] = []
     for shape_name in args.shapes.split(","):
         shape = SHAPES[shape_name]
         true_body = open_body.shaped(open_body.shape_space.parse(shape)) if shape else open_body
         for outfit in args.outfits.split(","):
             if outfit == "bare":
-                scans = bare_scans(work, shape_name, true_body)
+                groups.append(lambda s=shape_name, b=true_body: [
+                    dict(r, body=b) for r in bare_scans(work, s, b)])
             else:
-                scans = clothed_scans(work, shape_name, shape, outfit)
-            rows_in += [dict(s, body=s.get("body", true_body)) for s in scans]
-    results = []
+                groups.append(lambda n=shape_name, s=shape, o=outfit: clothed_scans(
+                    work, n, s, o, threads))
+    rows_in = [row for group in side_by_side(groups, args.jobs) for row in group]
     log = work / "accuracy.jsonl"
-    with open(log, "w") as fh:
-        for row in rows_in:
-            res = fit_row(work, row, open_body, row["body"])
-            results.append(res)
-            fh.write(json.dumps(res) + "\n")
-            fh.flush()
-            print(json.dumps(res), file=sys.stderr)
+    done: dict[str, dict] = {}
+    if log.exists() and not args.refit:
+        for line in log.read_text("utf-8").splitlines():
+            if line.strip():
+                res = json.loads(line)
+                done[res["scan"]] = res
+    lock = threading.Lock()
+    with open(log, "w" if args.refit else "a") as fh:
+        def fit_one(row: dict) -> dict:
+            if row["scan"] in done:
+                return done[row["scan"]]
+            res = fit_row(work, row, open_body, row["body"], args.jobs)
+            with lock:
+                fh.write(json.dumps(res) + "\n")
+                fh.flush()
+                print(json.dumps(res), file=sys.stderr)
+            return res
+
+        results = side_by_side([lambda r=row: fit_one(r) for row in rows_in], args.jobs)
     text = table(results)
     print(text)
     if args.write_results:
