@@ -38,6 +38,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -368,6 +369,27 @@ def _gm(r2: torch.Tensor, sigma: float) -> torch.Tensor:
     return r2 / (r2 + sigma * sigma)
 
 
+@dataclasses.dataclass
+class _RowPairs:
+    """The pairs one row of :meth:`_Objective.data_terms` is scored on.
+
+    Attributes:
+        body_of_sample: ``[N]`` for each scan sample, its nearest agreeing body vertex;
+            sample_paired: ``[N]`` bool, whether one agreed.
+        sample_of_body: ``[n]`` for each body vertex, its nearest agreeing scan sample;
+            body_paired: ``[n]`` bool, whether one agreed.
+        nearest_sample: ``[n]`` each body vertex's nearest scan sample, agreeing or not.
+        outside: ``[n]`` 1.0 where a body vertex is outside the clothing, else 0.0.
+    """
+
+    body_of_sample: torch.Tensor
+    sample_paired: torch.Tensor
+    sample_of_body: torch.Tensor
+    body_paired: torch.Tensor
+    nearest_sample: torch.Tensor
+    outside: torch.Tensor
+
+
 class _Objective:
     """The data terms and priors for a batch of (scan, start) pairs."""
 
@@ -432,38 +454,65 @@ class _Objective:
         touches; a sample with no agreeing neighbour among its :data:`NEIGHBOURS` nearest
         costs as much as a far one. With ``robust_inside`` the inside term is under the
         same kernel (for ranking starts: a limb near its place but not yet in it would
-        otherwise pay more than one hidden in the trunk)."""
-        from scipy.spatial import cKDTree
+        otherwise pay more than one hidden in the trunk).
 
+        Most of the time is finding the pairs (k-d tree searches, which release the GIL):
+        with torch on more than one thread, the rows' pairs are found on that many threads
+        (one row's searches on all of them), outside autograd. The terms are then computed
+        one row after the other, so the numbers and their gradients are the same as on one
+        thread."""
+        vs_np = verts.detach().numpy()
+        vn_detached = normals.detach()
+        rows, threads = verts.shape[0], torch.get_num_threads()
+
+        def pairs(b: int) -> _RowPairs:
+            return self._row_pairs(b, vs_np[b], vn_detached[b], threads if rows == 1 else 1)
+
+        if rows > 1 and threads > 1:
+            with ThreadPoolExecutor(max_workers=min(threads, rows)) as pool:
+                found = list(pool.map(pairs, range(rows)))
+        else:
+            found = [pairs(b) for b in range(rows)]
         s2b, b2s, ins = [], [], []
-        vsub_np = verts.detach().numpy()
-        for b in range(verts.shape[0]):
+        for b, pr in enumerate(found):
             k = self.owner[b]
             vs, vn = verts[b], normals[b]
             p, pn = self.points[k], self.normals[k]
             # scan -> body: nearest agreeing body vertex of each scan sample
-            j, ok = _agreeing(cKDTree(vsub_np[b]).query(p.numpy(), k=NEIGHBOURS)[1], pn, vn)
-            d = p - vs[j]
-            along = (d * vn[j]).sum(-1) ** 2
+            d = p - vs[pr.body_of_sample]
+            along = (d * vn[pr.body_of_sample]).sum(-1) ** 2
             r2 = along + self.cfg.tangential * ((d * d).sum(-1) - along)
-            s2b.append(torch.where(ok, _gm(r2, sigma), torch.ones_like(r2)).mean())
+            s2b.append(torch.where(pr.sample_paired, _gm(r2, sigma), torch.ones_like(r2)).mean())
             # body -> scan: nearest agreeing scan sample of each body vertex
-            i_near = self.trees[k].query(vsub_np[b], k=NEIGHBOURS)[1]
-            i, okb = _agreeing(i_near, vn, pn)
-            e = vs - p[i]
-            along_b = (e * pn[i]).sum(-1) ** 2
+            e = vs - p[pr.sample_of_body]
+            along_b = (e * pn[pr.sample_of_body]).sum(-1) ** 2
             r2b = along_b + self.cfg.tangential * ((e * e).sum(-1) - along_b)
-            b2s.append(torch.where(okb, _gm(r2b, sigma), torch.ones_like(r2b)).mean())
+            b2s.append(torch.where(pr.body_paired, _gm(r2b, sigma), torch.ones_like(r2b)).mean())
             # inside: vertices out of the clothing pay their squared distance to it
-            w = self.targets[k].inside.query(vs)
-            e0 = vs - p[torch.from_numpy(i_near[:, 0])]
-            out = (w < self.cfg.inside_threshold).float()
+            e0 = vs - p[pr.nearest_sample]
             d0 = torch.relu((e0 * e0).sum(-1).clamp_min(1e-12).sqrt()
                             - self.cfg.inside_tolerance) ** 2
             cost = _gm(d0, sigma) if robust_inside else d0 / (sigma * sigma)
-            ins.append((out * cost).mean())
+            ins.append((pr.outside * cost).mean())
         return {"scan_to_body": torch.stack(s2b), "body_to_scan": torch.stack(b2s),
                 "inside": torch.stack(ins)}
+
+    def _row_pairs(self, b: int, vs: np.ndarray, vn: torch.Tensor, workers: int = 1
+                   ) -> _RowPairs:
+        """The pairs of row ``b`` of :meth:`data_terms` (body vertices ``vs [n, 3]``, their
+        normals ``vn [n, 3]``, no gradient), its searches on ``workers`` threads."""
+        from scipy.spatial import cKDTree
+
+        k = self.owner[b]
+        p, pn = self.points[k], self.normals[k]
+        with torch.no_grad():
+            j, ok = _agreeing(cKDTree(vs).query(p.numpy(), k=NEIGHBOURS, workers=workers)[1],
+                              pn, vn)
+            i_near = self.trees[k].query(vs, k=NEIGHBOURS, workers=workers)[1]
+            i, okb = _agreeing(i_near, vn, pn)
+            w = self.targets[k].inside.query(torch.from_numpy(vs))
+            outside = (w < self.cfg.inside_threshold).float()
+        return _RowPairs(j, ok, i, okb, torch.from_numpy(i_near[:, 0]), outside)
 
     def priors(self, pose: torch.Tensor, shape: torch.Tensor) -> dict[str, torch.Tensor]:
         body_pose = pose[:, 3:]

@@ -84,6 +84,38 @@ def test_inside_term_charges_only_vertices_out_of_the_clothing(tmp_path, open_bo
     assert terms[0.4] > 1.0 and terms[1.5] == 0.0
 
 
+def test_data_terms_on_two_threads_equal_one(tmp_path, open_body):
+    """Several rows (bodies posed differently against two scans) and one row: the pairs found
+    on two threads give the same terms and the same gradients, bit for bit, as on one."""
+    from fite_core.device import torch_threads
+
+    model = _BodyModel(open_body)
+    cfg = ScanFitConfig(**SMALL)
+    scans = [load_scan(bare_scan(open_body, tmp_path / f"b{y}.ply", yaw_deg=y)[0])
+             for y in (0.0, 40.0)]
+    obj = _Objective(model, scan_targets(scans, cfg), cfg, 1200, None)
+    rng = np.random.default_rng(0)
+    base = model.v0[None].repeat(5, 1, 1)
+    offsets = torch.as_tensor(rng.normal(0.0, 0.02, base.shape), dtype=torch.float32)
+    for rows in (5, 1):
+        obj.owner = [b % 2 for b in range(rows)]
+        got = []
+        for threads in (1, 2):
+            verts = (base[:rows] + offsets[:rows]).requires_grad_(True)
+            with torch_threads(1):
+                normals = vertex_normals_batched(verts, model.faces_t)
+            with torch_threads(threads):
+                terms = obj.data_terms(verts, normals, 0.05)
+            with torch_threads(1):  # torch's own sums differ in the last bit across threads
+                sum(t.sum() for t in terms.values()).backward()
+            got.append(({k: t.detach() for k, t in terms.items()}, verts.grad))
+        (t1, g1), (t2, g2) = got
+        assert t1["scan_to_body"].shape == (rows,)
+        for k in t1:
+            assert torch.equal(t1[k], t2[k]), k
+        assert torch.equal(g1, g2) and g1.abs().sum() > 0
+
+
 def test_a_small_fit_recovers_pose_and_shape(tmp_path, open_body):
     path, true, pose, transl = bare_scan(open_body, tmp_path / "bare.ply")
     cfg = ScanFitConfig(**SMALL)
