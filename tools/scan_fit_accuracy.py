@@ -45,6 +45,7 @@ sys.path.insert(0, str(REPO))
 from fite_core.body.files import load_body  # noqa: E402
 from fite_core.body.lbs import pose_body  # noqa: E402
 from fite_core.body.model import BodyModel  # noqa: E402
+from fite_core.data.garments import OUTFITS  # noqa: E402
 from fite_core.data.occupancy import outer_faces  # noqa: E402
 from fite_core.data.subject import open_subject  # noqa: E402
 from fite_core.eval.fitting import fit_errors  # noqa: E402
@@ -257,6 +258,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.jobs < 1:
         parser.error(f"--jobs must be >= 1, not {args.jobs}")
+    for flag, given, known in (("--shapes", args.shapes, SHAPES),
+                               ("--outfits", args.outfits, ("bare", *OUTFITS))):
+        unknown = [n for n in given.split(",") if n not in known]
+        if unknown:
+            parser.error(f"{flag}: unknown {', '.join(map(repr, unknown))}; "
+                         f"known: {', '.join(known)}")
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
     open_body = load_body("open")
