@@ -33,6 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--per-iteration-search", action="store_true",
                    help="search correspondences every iteration instead of caching them")
     t.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    t.add_argument("--seed", type=int, default=None,
+                   help="seed of the samples, the network's start and the batches (default 0)")
     t.add_argument("--quiet", action="store_true")
     t.add_argument("--json", action="store_true", help="print the result as one JSON line")
     t.set_defaults(func=_train)
@@ -93,6 +95,8 @@ def _train(args: argparse.Namespace) -> int:
         over["cache_correspondences"] = False
     if args.threads is not None:
         over["threads"] = args.threads
+    if args.seed is not None:
+        over["seed"] = args.seed
     if args.motions is not None:
         over["train_motions"] = tuple(m.strip() for m in args.motions.split(",") if m.strip())
     if args.field is not None:

@@ -23,3 +23,25 @@ def test_field_switch_trains_and_extracts_with_the_runs_field(tmp_path, open_bod
                       "--quiet"]) != 0
     err = capsys.readouterr().err
     assert "skinning field not found" in err and "none.npz" in err
+
+
+def test_seed_is_kept_in_the_run_and_changes_the_run(tmp_path, open_body, capsys):
+    """``--seed`` goes into the run's config; another seed trains another curve; a run folder
+    of one seed is not resumed under another."""
+    from fite_core.runs import RunFolder
+
+    subj = write_posed_subject(tmp_path / "subj", open_body, 2, 0)
+    curves = {}
+    for seed in (3, 4):
+        run = tmp_path / f"s{seed}"
+        assert fite_main(["template", "train", "--subject", str(subj), "--profile", "tiny",
+                          "--field", "nearest", "--out", str(run), "--steps", "3",
+                          "--seed", str(seed), "--quiet", "--json"]) == 0
+        assert load_run_config(run).seed == seed
+        curves[seed] = [r["loss"] for r in RunFolder(run).step_records()]
+    assert len(curves[3]) == 3 and curves[3] != curves[4]
+    capsys.readouterr()
+    assert fite_main(["template", "train", "--subject", str(subj), "--profile", "tiny",
+                      "--field", "nearest", "--out", str(tmp_path / "s3"), "--steps", "3",
+                      "--seed", "4", "--quiet"]) != 0
+    assert "another configuration" in capsys.readouterr().err
