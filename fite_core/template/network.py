@@ -30,12 +30,17 @@ class NetworkConfig:
     point and concatenated to the first layer's input, whose grid columns start at zero (so the
     initial shape is still the geometric-init sphere). The grid learns ``grid_lr_mult`` times
     faster than the MLP. The pose condition is unchanged.
+
+    ``cond_variance``: the pose condition keeps only the directions that carry this fraction of
+    the training frames' condition variance (:meth:`OccupancyNetwork.set_condition_subspace`);
+    ``1.0`` keeps every direction.
     """
 
     width: int = 256
     depth: int = 8
     skip_layer: int = 4
     cond_dim: int = 8
+    cond_variance: float = 0.999
     weight_norm: bool = True
     geometric_init: bool = True
     init_radius: float = 0.5
@@ -60,6 +65,11 @@ class OccupancyNetwork(nn.Module):
     ``forward(x [..., 3], cond [..., 69]) -> logits [...]`` where ``cond = pose[3:] / pi``
     (the root rotation is not a condition). Inputs are normalised by the canonical body's
     bounding box (``center``, ``scale`` buffers) so the sphere init sits on the body.
+
+    Before its embedding, a condition is projected onto the affine subspace of the training
+    frames' conditions (``cond_mean [69]``, ``cond_projector [69, 69]`` buffers, set by
+    :meth:`set_condition_subspace`; the identity until then, and in checkpoints saved without
+    them): a pose direction the training frames did not move along cannot move the network.
     """
 
     def __init__(self, config: NetworkConfig, center: Sequence[float] = (0.0, 0.0, 0.0),
@@ -72,6 +82,10 @@ class OccupancyNetwork(nn.Module):
         self.config = c
         self.register_buffer("center", torch.tensor(list(center), dtype=torch.float32))
         self.register_buffer("scale", torch.tensor(float(scale), dtype=torch.float32))
+        n_cond = NUM_JOINTS * 3 - 3
+        self.register_buffer("cond_mean", torch.zeros(n_cond))
+        self.register_buffer("cond_projector", torch.eye(n_cond))
+        self._register_load_state_dict_pre_hook(_full_condition_when_missing)
         self.cond_embed = nn.Linear(NUM_JOINTS * 3 - 3, c.cond_dim)
         extra = 3 + c.cond_dim
         self.grids = nn.ParameterList()
@@ -140,9 +154,37 @@ class OccupancyNetwork(nn.Module):
                            "lr_mult": self.config.grid_lr_mult})
         return groups
 
+    def set_condition_subspace(self, conds: torch.Tensor) -> int:
+        """Keep the principal directions of the training conditions ``conds [N, 69]`` that
+        carry ``config.cond_variance`` of their variance (all when it is ``>= 1``; none when
+        the frames share one pose: then every condition becomes theirs). Returns how many
+        directions are kept.
+
+        Measured on the dress (docs/results.md, "The pose condition's subspace"): its three
+        training motions span six directions; the held-out twist moves along ones they
+        barely touch, and there the unprojected network's occupancy was arbitrary.
+        """
+        conds = conds.detach().to(self.cond_mean).reshape(-1, self.cond_mean.shape[0])
+        mean = conds.mean(0)
+        if self.config.cond_variance >= 1.0:
+            projector, kept = torch.eye(len(mean)).to(mean), len(mean)
+        else:
+            _, s, vt = torch.linalg.svd(conds - mean, full_matrices=False)
+            var = s.square() / len(conds)
+            # a direction whose spread is below 1e-6 (rounding) is never kept
+            kept = min(int((var.cumsum(0) < self.config.cond_variance * var.sum()).sum()) + 1,
+                       int((var > 1e-12).sum()))
+            basis = vt[:kept]
+            projector = basis.T @ basis
+        self.cond_mean.copy_(mean)
+        self.cond_projector.copy_(projector)
+        return kept
+
     def embed(self, cond: torch.Tensor) -> torch.Tensor:
-        """``cond [..., 69]`` -> embedding ``[..., cond_dim]``."""
-        return self.cond_embed(cond)
+        """``cond [..., 69]`` -> embedding ``[..., cond_dim]`` (of its projection onto the
+        training conditions' subspace)."""
+        projected = self.cond_mean + (cond - self.cond_mean) @ self.cond_projector
+        return self.cond_embed(projected)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None,
                 cond_emb: torch.Tensor | None = None) -> torch.Tensor:
@@ -167,6 +209,14 @@ class OccupancyNetwork(nn.Module):
                 h = self.act(h)
         return -self.config.logit_scale * h[..., 0]
 
+
+
+def _full_condition_when_missing(state: dict, prefix: str, *_: object) -> None:
+    """Load hook: a checkpoint saved before the condition subspace existed keeps the full
+    condition it was trained with (zero mean, identity projector)."""
+    for name, value in (("cond_mean", torch.zeros(NUM_JOINTS * 3 - 3)),
+                        ("cond_projector", torch.eye(NUM_JOINTS * 3 - 3))):
+        state.setdefault(prefix + name, value)
 
 
 def pose_condition(pose: torch.Tensor | np.ndarray) -> torch.Tensor:

@@ -68,13 +68,19 @@ def lr_at(cfg: TemplateTrainConfig, step: int) -> float:
     return cfg.lr * (1.0 + (cfg.lr_final - 1.0) * frac)
 
 
-def build_network(cfg: TemplateTrainConfig, body: BodyModel) -> OccupancyNetwork:
+def build_network(cfg: TemplateTrainConfig, body: BodyModel,
+                  pools: list[FramePool] | None = None) -> OccupancyNetwork:
+    """A freshly initialised network (seeded by ``cfg.seed``) normalised to the canonical
+    body's box; with the training ``pools``, its pose condition is kept to their subspace."""
     canon = body_in_canonical_pose(body)
     lo, hi = canon.min(0), canon.max(0)
     center = (lo + hi) / 2.0
     scale = float((hi - lo).max() / 2.0)
     torch.manual_seed(cfg.seed)
-    return OccupancyNetwork(cfg.network, center=center.tolist(), scale=scale)
+    net = OccupancyNetwork(cfg.network, center=center.tolist(), scale=scale)
+    if pools:
+        net.set_condition_subspace(torch.stack([p.cond for p in pools]))
+    return net
 
 
 def _batch(pools: list[FramePool], cfg: TemplateTrainConfig, step: int, net: OccupancyNetwork,
@@ -249,7 +255,7 @@ def train_template(
         prep_s = time.perf_counter() - t0
         stats["pool_points"] = float(sum(p.points.shape[0] for p in pools))
 
-        net = build_network(cfg, body).to(device)
+        net = build_network(cfg, body, pools).to(device)
         opt = torch.optim.Adam(net.param_groups(cfg.lr), lr=cfg.lr)
         step, elapsed = 0, 0.0
         if ckpt is not None:
@@ -257,6 +263,8 @@ def train_template(
             opt.load_state_dict(ckpt["optimizer"])
             step, elapsed = int(ckpt["step"]), float(ckpt["elapsed"])
             torch.set_rng_state(ckpt["rng"])
+        stats["cond_directions"] = float(
+            torch.linalg.matrix_rank(net.cond_projector, hermitian=True))
 
         def step_fn(s: int) -> dict[str, float]:
             net.train()

@@ -174,7 +174,7 @@ def train_template_ls(subject_dir: str | Path, run_dir: str | Path,
             pools.append(pool)
         prep_s = time.perf_counter() - t0
 
-        net = build_network(cfg, body).to(device)
+        net = build_network(cfg, body, pools).to(device)
         opt = torch.optim.Adam(net.param_groups(cfg.lr) + [
             {"params": list(field.parameters()), "lr": ls_config.lr,
              "lr_mult": ls_config.lr / cfg.lr}])

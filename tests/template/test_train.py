@@ -32,6 +32,12 @@ def test_resume_after_interrupt_repeats_the_loss_curve(tmp_path, open_body, gaus
     straight = train_template(subj, tmp_path / "a", cfg, field=gaussian_field, progress=False)
     assert straight.step == 8 and straight.iou is not None
     assert torch.get_num_threads() == threads  # the run's own thread count is given back
+    # the condition is kept to the 3 training poses' subspace: 2 directions about their mean
+    model = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=True)["model"]
+    poses = np.stack([np.load(f)["pose"] for f in sorted((subj / "train").glob("*.npz"))])
+    assert torch.allclose(model["cond_mean"], torch.as_tensor(poses[:, 3:] / np.pi).mean(0),
+                          atol=1e-6)
+    assert straight.stats["cond_directions"] == 2
 
     def stop(step, loss):
         if step == 6:
