@@ -86,7 +86,7 @@ class OccupancyNetwork(nn.Module):
         self.register_buffer("cond_mean", torch.zeros(n_cond))
         self.register_buffer("cond_projector", torch.eye(n_cond))
         self._register_load_state_dict_pre_hook(_full_condition_when_missing)
-        self.cond_embed = nn.Linear(NUM_JOINTS * 3 - 3, c.cond_dim)
+        self.cond_embed = nn.Linear(n_cond, c.cond_dim)
         extra = 3 + c.cond_dim
         self.grids = nn.ParameterList()
         if c.grid_res > 0:
