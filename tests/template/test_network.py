@@ -45,7 +45,7 @@ def test_condition_subspace_drops_the_directions_the_training_poses_did_not_take
     # before any subspace is set the condition is used whole
     c = torch.rand(69)
     assert torch.equal(net.embed(c), net.cond_embed(c))
-    # training conditions spread along directions 0 and 5, and barely along 9 (6e-6 of the
+    # training conditions spread along directions 0 and 5, and barely along 9 (5e-6 of the
     # variance: dropped at the default 0.999); the three sequences are orthogonal
     seqs, _ = torch.linalg.qr(torch.cat([torch.ones(20, 1), torch.rand(20, 3)], 1))
     conds = torch.full((69,), 0.1).repeat(20, 1)
