@@ -14,6 +14,9 @@ from torch import nn
 from fite_core.body.model import NUM_JOINTS
 from fite_core.errors import FiteError
 
+COND_SIZE = NUM_JOINTS * 3 - 3
+"""Values in a pose condition: every joint's axis-angle but the root's."""
+
 # ----------------------------------------------------------------------------- network
 
 
@@ -82,11 +85,10 @@ class OccupancyNetwork(nn.Module):
         self.config = c
         self.register_buffer("center", torch.tensor(list(center), dtype=torch.float32))
         self.register_buffer("scale", torch.tensor(float(scale), dtype=torch.float32))
-        n_cond = NUM_JOINTS * 3 - 3
-        self.register_buffer("cond_mean", torch.zeros(n_cond))
-        self.register_buffer("cond_projector", torch.eye(n_cond))
+        self.register_buffer("cond_mean", torch.zeros(COND_SIZE))
+        self.register_buffer("cond_projector", torch.eye(COND_SIZE))
         self._register_load_state_dict_pre_hook(_full_condition_when_missing)
-        self.cond_embed = nn.Linear(n_cond, c.cond_dim)
+        self.cond_embed = nn.Linear(COND_SIZE, c.cond_dim)
         extra = 3 + c.cond_dim
         self.grids = nn.ParameterList()
         if c.grid_res > 0:
@@ -164,7 +166,7 @@ class OccupancyNetwork(nn.Module):
         training motions span six directions; the held-out twist moves along ones they
         barely touch, and there the unprojected network's occupancy was arbitrary.
         """
-        conds = conds.detach().to(self.cond_mean).reshape(-1, self.cond_mean.shape[0])
+        conds = conds.detach().to(self.cond_mean).reshape(-1, COND_SIZE)
         mean = conds.mean(0)
         if self.config.cond_variance >= 1.0:
             projector, kept = torch.eye(len(mean)).to(mean), len(mean)
@@ -214,8 +216,8 @@ class OccupancyNetwork(nn.Module):
 def _full_condition_when_missing(state: dict, prefix: str, *_: object) -> None:
     """Load hook: a checkpoint saved before the condition subspace existed keeps the full
     condition it was trained with (zero mean, identity projector)."""
-    for name, value in (("cond_mean", torch.zeros(NUM_JOINTS * 3 - 3)),
-                        ("cond_projector", torch.eye(NUM_JOINTS * 3 - 3))):
+    for name, value in (("cond_mean", torch.zeros(COND_SIZE)),
+                        ("cond_projector", torch.eye(COND_SIZE))):
         state.setdefault(prefix + name, value)
 
 
