@@ -56,6 +56,12 @@ class NetworkConfig:
     grid_init: float = 0.1
     grid_lr_mult: float = 10.0
 
+    def __post_init__(self) -> None:
+        if not 0.0 < self.cond_variance <= 1.0:
+            raise FiteError("the condition's variance fraction is out of range",
+                            field="network.cond_variance", expected="0 < value <= 1",
+                            found=str(self.cond_variance))
+
     @property
     def grid_dim(self) -> int:
         return self.grid_channels * self.grid_levels if self.grid_res > 0 else 0
@@ -158,7 +164,7 @@ class OccupancyNetwork(nn.Module):
 
     def set_condition_subspace(self, conds: torch.Tensor) -> int:
         """Keep the principal directions of the training conditions ``conds [N, 69]`` that
-        carry ``config.cond_variance`` of their variance (all when it is ``>= 1``; none when
+        carry ``config.cond_variance`` of their variance (all when it is ``1``; none when
         the frames share one pose: then every condition becomes theirs). Returns how many
         directions are kept.
 
@@ -168,7 +174,7 @@ class OccupancyNetwork(nn.Module):
         """
         conds = conds.detach().to(self.cond_mean).reshape(-1, COND_SIZE)
         mean = conds.mean(0)
-        if self.config.cond_variance >= 1.0:
+        if self.config.cond_variance == 1.0:
             projector, kept = torch.eye(len(mean)).to(mean), len(mean)
         else:
             _, s, vt = torch.linalg.svd(conds - mean, full_matrices=False)

@@ -2,8 +2,10 @@
 
 import dataclasses
 
+import pytest
 import torch
 
+from fite_core.errors import FiteError
 from fite_core.template.network import NetworkConfig, OccupancyNetwork
 
 
@@ -92,3 +94,16 @@ def test_condition_subspace_of_one_pose_and_of_a_full_variance_and_old_checkpoin
     old.load_state_dict(state)
     assert torch.equal(old.cond_projector, torch.eye(69))
     assert torch.allclose(old.embed(c), net.cond_embed(c))
+
+
+@pytest.mark.parametrize("value", [0.0, -0.5, 1.5])
+def test_a_condition_variance_out_of_range_is_refused_naming_the_field(value):
+    """Refused when the config is made (a profile override, a run's config.toml), before any
+    sampling."""
+    from fite_core.template.config import profile_config
+
+    with pytest.raises(FiteError, match="cond_variance") as err:
+        NetworkConfig(width=16, depth=2, skip_layer=1, cond_variance=value)
+    assert str(value) in str(err.value)
+    with pytest.raises(FiteError, match="cond_variance"):
+        profile_config("tiny", network={"cond_variance": value})
