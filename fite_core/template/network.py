@@ -59,7 +59,7 @@ class NetworkConfig:
     def __post_init__(self) -> None:
         if not 0.0 < self.cond_variance <= 1.0:
             raise FiteError("the condition's variance fraction is out of range",
-                            field="network.cond_variance", expected="0 < value <= 1",
+                            field="cond_variance", expected="0 < value <= 1",
                             found=str(self.cond_variance))
 
     @property
