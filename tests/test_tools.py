@@ -36,9 +36,9 @@ def _tool_module(name: str):
 
 
 def test_canonical_disagreement_against_a_hand_computed_case():
-    """Three frames put samples at the same canonical points: frame 0 and 1 (motion a) agree,
-    frame 2 (motion b) has the other label at the first point. A sample far away has no
-    neighbour (NaN); a frame's own samples never count."""
+    """Frames 0 and 1 are of motion a, frame 2 of motion b. Near the origin frame 1 says
+    outside where frames 0 and 2 say inside. A sample far away has no neighbour (NaN); a
+    frame's own samples never count."""
     disagreement = _tool_module("canonical_agreement").disagreement
     canon = np.array([[0, 0, 0], [0, 0, 0], [0, 0, 0.001], [0, 0, 0.001], [1, 1, 1],
                       [0, 0, 0.0005]], float)

@@ -9,10 +9,10 @@ samples (the run's sample settings, one draw) are mapped to the canonical pose w
 correspondence search; samples with exactly one root are kept. For each kept sample, the
 samples of *other* frames within ``--radius`` metres of its canonical point are found, and
 the fraction of them with the other label is its disagreement. Printed per band of distance
-from the posed body and per label: the mean disagreement over all other frames, over frames
-of the same motion (name prefix) and over the other motions. A surface passing through the
-ball gives some disagreement even for a perfectly consistent subject (about 0.1 at 1 cm
-near the body of the dress).
+from the posed body (its nearest vertex) and per label: the mean disagreement over all other
+frames, over frames of the same motion (name prefix) and over the other motions. A surface
+passing through the ball gives some disagreement even for a perfectly consistent subject
+(0.13 at 1 cm within 5 cm of the dress's body).
 """
 
 from __future__ import annotations
