@@ -26,6 +26,20 @@ def test_scan_fit_accuracy_names_an_unknown_shape_or_outfit(tmp_path, flag, valu
     assert not (tmp_path / "work").exists()
 
 
+@pytest.mark.parametrize("flag, value, shown", [("--points", "0", "0"),
+                                                ("--queries", "-1", "-1"),
+                                                ("--radius", "0", "0.0")])
+def test_canonical_agreement_refuses_a_count_or_radius_that_is_not_positive(tmp_path, flag,
+                                                                           value, shown):
+    """Stopped before any file is read, naming the option (a zero radius used to print a
+    table of empty rows)."""
+    out = subprocess.run([sys.executable, str(REPO / "tools" / "canonical_agreement.py"),
+                          "--run", str(tmp_path / "run"), "--subject", str(tmp_path / "s"),
+                          flag, value], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2
+    assert f"{flag} must be > 0, not {shown}" in out.stderr
+
+
 def _tool_module(name: str):
     import importlib.util
 

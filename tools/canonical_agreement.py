@@ -77,6 +77,10 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args()
+    for flag, value in (("--points", args.points), ("--queries", args.queries),
+                        ("--radius", args.radius)):
+        if not value > 0:
+            ap.error(f"{flag} must be > 0, not {value}")
 
     cfg = load_run_config(args.run)
     subject = open_subject(args.subject)
