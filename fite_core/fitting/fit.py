@@ -24,8 +24,9 @@ shifted, its legs searched (:func:`_leg_search`), its trunk and legs fitted, all
 together and without the arms' vertices; the best start per scan by the whole objective
 continues. Then all scans together with the shared shape: the trunk and legs with the height
 value, the legs searched again, each arm searched (:func:`_limb_search`), everything with
-the whole shape on ``scan_points`` samples, ``sigma`` shrinking to ``sigma_end``; last, a
-few restarts at other heights (:func:`_height_search`).
+the whole shape on ``scan_points`` samples, ``sigma`` shrinking to ``sigma_end``, pairs
+searched every ``fine_pairs_every`` steps; last, only when ``height_tries`` names some,
+restarts at other heights (:func:`_height_search`).
 
 Scale: the body is scaled only when the scan is taller or shorter than any body the shape
 space makes (a child, a very tall person); otherwise the shape's height parameter explains
@@ -119,9 +120,13 @@ class ScanFitConfig:
             them).
         align_rigid_steps, align_pose_steps: Adam steps of the alignment stage.
         coarse_steps, fine_steps: Adam steps of the joint stages.
+        fine_pairs_every: the fine stage finds new pairs every this many steps; the steps
+            between score the last pairs at the body's new positions (the body moves
+            little there, and the pair searches are most of a step).
         limb_steps: Adam steps of each limb's search (:func:`_limb_search`).
         height_tries: offsets of the height value tried after the fine stage
-            (:func:`_height_search`); height_steps: Adam steps of each try.
+            (:func:`_height_search`; none by default: the longer fine stage does better in
+            the same time); height_steps: Adam steps of each try.
         sigma_align: Geman-McClure width (metres) of the alignment's turn and shift (wide:
             a body 30 cm off the scan is still pulled).
         sigma_limbs: the width of the limb searches, the alignment's pose steps and the
@@ -152,8 +157,9 @@ class ScanFitConfig:
     align_pose_steps: int = 60
     coarse_steps: int = 150
     limb_steps: int = 20
-    fine_steps: int = 150
-    height_tries: tuple[float, ...] = (-0.03, 0.03, 0.06)
+    fine_steps: int = 450
+    fine_pairs_every: int = 3
+    height_tries: tuple[float, ...] = ()
     height_steps: int = 40
     sigma_align: float = 0.25
     sigma_limbs: float = 0.1
@@ -177,6 +183,9 @@ class ScanFitConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if int(self.fine_pairs_every) < 1:
+            raise FiteError("bad pair interval", field="fine_pairs_every", expected=">= 1",
+                            found=str(self.fine_pairs_every))
         for name in ("scan_points", "coarse_points", "body_points"):
             if int(getattr(self, name)) < 100:
                 raise FiteError("too few points", field=name, expected=">= 100",
@@ -446,7 +455,8 @@ class _Objective:
         return total / SELF_DEPTH_M ** 2
 
     def data_terms(self, verts: torch.Tensor, normals: torch.Tensor, sigma: float,
-                   robust_inside: bool = False) -> dict[str, torch.Tensor]:
+                   robust_inside: bool = False, pairs: list[_RowPairs] | None = None
+                   ) -> dict[str, torch.Tensor]:
         """Scan-to-body, body-to-scan and inside terms ``[B]`` of the posed body vertices
         ``verts [B, n, 3]`` (those of ``subset``) with unit ``normals [B, n, 3]`` (element
         ``b`` is fitted to target ``owner[b]``). A pair counts only where the two
@@ -460,19 +470,9 @@ class _Objective:
         with torch on more than one thread, the rows' pairs are found on that many threads
         (one row's searches on all of them), outside autograd. The terms are then computed
         one row after the other, so the numbers and their gradients are the same as on one
-        thread."""
-        vs_np = verts.detach().numpy()
-        vn_detached = normals.detach()
-        rows, threads = verts.shape[0], torch.get_num_threads()
-
-        def pairs(b: int) -> _RowPairs:
-            return self._row_pairs(b, vs_np[b], vn_detached[b], threads if rows == 1 else 1)
-
-        if rows > 1 and threads > 1:
-            with ThreadPoolExecutor(max_workers=min(threads, rows)) as pool:
-                found = list(pool.map(pairs, range(rows)))
-        else:
-            found = [pairs(b) for b in range(rows)]
+        thread. Given ``pairs`` (:meth:`find_pairs` on the same rows, perhaps a step
+        earlier), those are scored instead of searching again."""
+        found = pairs if pairs is not None else self.find_pairs(verts, normals)
         s2b, b2s, ins = [], [], []
         for b, pr in enumerate(found):
             k = self.owner[b]
@@ -496,6 +496,21 @@ class _Objective:
             ins.append((pr.outside * cost).mean())
         return {"scan_to_body": torch.stack(s2b), "body_to_scan": torch.stack(b2s),
                 "inside": torch.stack(ins)}
+
+    def find_pairs(self, verts: torch.Tensor, normals: torch.Tensor) -> list[_RowPairs]:
+        """The pairs of every row of ``verts [B, n, 3]`` (normals ``[B, n, 3]``), rows side
+        by side on torch's threads (see :meth:`data_terms`)."""
+        vs_np = verts.detach().numpy()
+        vn_detached = normals.detach()
+        rows, threads = verts.shape[0], torch.get_num_threads()
+
+        def pairs(b: int) -> _RowPairs:
+            return self._row_pairs(b, vs_np[b], vn_detached[b], threads if rows == 1 else 1)
+
+        if rows > 1 and threads > 1:
+            with ThreadPoolExecutor(max_workers=min(threads, rows)) as pool:
+                return list(pool.map(pairs, range(rows)))
+        return [pairs(b) for b in range(rows)]
 
     def _row_pairs(self, b: int, vs: np.ndarray, vn: torch.Tensor, workers: int = 1
                    ) -> _RowPairs:
@@ -527,11 +542,20 @@ class _Objective:
                  scale: float, sigma: float, robust_inside: bool = False
                  ) -> dict[str, torch.Tensor]:
         """Every term ``[B]`` of the body in ``pose [B,72]``, ``transl [B,3]``."""
+        return self.evaluate_on(pose, transl, shape, scale, sigma, robust_inside)[0]
+
+    def evaluate_on(self, pose: torch.Tensor, transl: torch.Tensor, shape: torch.Tensor,
+                    scale: float, sigma: float, robust_inside: bool = False,
+                    pairs: list[_RowPairs] | None = None
+                    ) -> tuple[dict[str, torch.Tensor], list[_RowPairs]]:
+        """:meth:`evaluate`, scored on ``pairs`` when given (else found anew); also returns
+        the pairs used."""
         verts, normals, joints = self.model.posed(shape, scale, pose, transl, self.subset)
-        terms = self.data_terms(verts, normals, sigma, robust_inside)
+        found = pairs if pairs is not None else self.find_pairs(verts, normals)
+        terms = self.data_terms(verts, normals, sigma, robust_inside, found)
         terms["self"] = self.self_penetration(verts, joints)
         terms.update(self.priors(pose, shape))
-        return terms
+        return terms, found
 
     def total(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
         c = self.cfg
@@ -688,14 +712,16 @@ def _optimise(objective: _Objective, pose: torch.Tensor, transl: torch.Tensor,
               shape: torch.Tensor, scale: float, steps: int, sigmas: tuple[float, float],
               free: Sequence[int], fit_shape: bool, cfg: ScanFitConfig,
               tick: Callable[[], None], fit_transl: bool = True, lr_scale: float = 1.0,
-              shape_free: Sequence[int] | None = None, yaw_only: bool = False) -> dict:
+              shape_free: Sequence[int] | None = None, yaw_only: bool = False,
+              pairs_every: int = 1) -> dict:
     """Adam over the ``free`` joints of ``pose [B,72]``, ``transl [B,3]`` (with
     ``fit_transl``) and, with ``fit_shape``, the shared ``shape`` (kept in its bounds; only
     its ``shape_free`` values when given; with ``yaw_only`` the root turns only about the
     up axis);
     ``sigma`` shrinks geometrically over the steps and the learning rates (``lr_scale``
     times the config's) fall linearly to a tenth, so the last steps settle rather than
-    wander. Returns the last terms ``[B]``."""
+    wander. New pairs are found every ``pairs_every`` steps; the steps between score the last
+    ones. Returns the last terms ``[B]``."""
     model = objective.model
     pose.requires_grad_(True)
     transl.requires_grad_(fit_transl)
@@ -720,10 +746,12 @@ def _optimise(objective: _Objective, pose: torch.Tensor, transl: torch.Tensor,
         shape_mask.zero_()
         shape_mask[list(shape_free)] = 1.0
     terms: dict = {}
+    pairs = None
     for step in range(max(steps, 1)):
         t = step / max(steps - 1, 1)
         sigma = math.exp((1 - t) * math.log(sigmas[0]) + t * math.log(sigmas[1]))
-        terms = objective.evaluate(pose, transl, shape, scale, sigma)
+        terms, pairs = objective.evaluate_on(
+            pose, transl, shape, scale, sigma, pairs=pairs if step % pairs_every else None)
         loss = objective.total(terms).sum()
         opt.zero_grad()
         loss.backward()
@@ -956,7 +984,7 @@ def fit_scans(targets: Sequence[ScanTarget], body: BodyModel,
     obj = _Objective(model, targets, cfg, cfg.scan_points, None)
     obj.owner = list(range(k))
     _optimise(obj, pose, transl, shape, scale, cfg.fine_steps, (cfg.sigma_fine, cfg.sigma_end),
-              ALL_JOINTS, True, cfg, tick, lr_scale=0.3)
+              ALL_JOINTS, True, cfg, tick, lr_scale=0.3, pairs_every=cfg.fine_pairs_every)
     stage[0] = "height"
     pose, transl, shape = _height_search(obj, pose, transl, shape, scale, cfg, tick)
 

@@ -13,9 +13,11 @@ from fite_core.data.scans import load_scan
 from fite_core.errors import FiteError
 from fite_core.eval.fitting import fit_errors
 from fite_core.fitting.fit import (
+    ALL_JOINTS,
     ScanFitConfig,
     _BodyModel,
     _Objective,
+    _optimise,
     fit_scans,
     scan_targets,
     unique_names,
@@ -114,6 +116,33 @@ def test_data_terms_on_two_threads_equal_one(tmp_path, open_body):
         for k in t1:
             assert torch.equal(t1[k], t2[k]), k
         assert torch.equal(g1, g2) and g1.abs().sum() > 0
+
+
+def test_pairs_are_searched_every_pairs_every_steps_and_scored_as_found(tmp_path, open_body):
+    """``_optimise`` searches pairs on steps 0, k, 2k, ... and scores the last ones between;
+    terms on pairs passed in equal those found on the spot at the same positions; a pair
+    interval below 1 is refused by name."""
+    model = _BodyModel(open_body)
+    cfg = ScanFitConfig(**SMALL)
+    obj = _Objective(model, scan_targets([load_scan(bare_scan(open_body, tmp_path / "b.ply")[0])],
+                                         cfg), cfg, 1200, None)
+    obj.owner = [0]
+    pose, transl = torch.zeros(1, 72), torch.zeros(1, 3)
+    shape = model.values0.clone()
+    verts, normals, _ = model.posed(shape, 1.0, pose, transl)
+    fresh = obj.data_terms(verts, normals, 0.05)
+    given = obj.data_terms(verts, normals, 0.05, pairs=obj.find_pairs(verts, normals))
+    for k in fresh:
+        assert torch.equal(fresh[k], given[k]), k
+    searches = []
+    find = obj.find_pairs
+    obj.find_pairs = lambda v, n: searches.append(1) or find(v, n)
+    _optimise(obj, pose, transl, shape, 1.0, 7, (0.05, 0.05), ALL_JOINTS, True, cfg,
+              lambda: None, pairs_every=3)
+    assert len(searches) == 3  # steps 0, 3 and 6
+    assert pose.abs().sum() > 0  # the steps between still moved the body
+    with pytest.raises(FiteError, match="fine_pairs_every"):
+        ScanFitConfig(fine_pairs_every=0)
 
 
 def test_a_small_fit_recovers_pose_and_shape(tmp_path, open_body):
