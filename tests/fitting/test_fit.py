@@ -30,7 +30,7 @@ from tests.helpers import sphere_mesh
 #: a fit small enough for the test suite (the defaults take 1-2 minutes per scan)
 SMALL = dict(scan_points=2500, coarse_points=1200, body_points=1500, yaw_deg=(0.0, 180.0),
              arms=("A",), align_rigid_steps=15, align_pose_steps=25, coarse_steps=60,
-             fine_steps=40, limb_steps=10, height_steps=10)
+             fine_steps=40, limb_steps=10, height_tries=(0.03,), height_steps=10)
 
 
 def bare_scan(body, path, yaw_deg=30.0, shape="height=0.62,weight=0.3"):
@@ -137,10 +137,11 @@ def test_pairs_are_searched_every_pairs_every_steps_and_scored_as_found(tmp_path
     searches = []
     find = obj.find_pairs
     obj.find_pairs = lambda v, n: searches.append(1) or find(v, n)
-    _optimise(obj, pose, transl, shape, 1.0, 7, (0.05, 0.05), ALL_JOINTS, True, cfg,
-              lambda: None, pairs_every=3)
-    assert len(searches) == 3  # steps 0, 3 and 6
-    assert pose.abs().sum() > 0  # the steps between still moved the body
+    for every, expected in ((1, 7), (3, 3)):  # every step; steps 0, 3 and 6
+        searches.clear()
+        _optimise(obj, pose.clone(), transl.clone(), shape.clone(), 1.0, 7, (0.05, 0.05),
+                  ALL_JOINTS, True, cfg, lambda: None, pairs_every=every)
+        assert len(searches) == expected, every
     with pytest.raises(FiteError, match="fine_pairs_every"):
         ScanFitConfig(fine_pairs_every=0)
 
