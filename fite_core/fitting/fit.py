@@ -49,6 +49,7 @@ from fite_core.body.model import BodyModel
 from fite_core.body.shape import ShapeSpace
 from fite_core.data.scans import Scan
 from fite_core.errors import FiteError
+from fite_core.fileio import check_field_types
 from fite_core.fitting.inside import InsideGrid, point_areas
 from fite_core.geometry.mesh import face_areas
 
@@ -183,7 +184,8 @@ class ScanFitConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if int(self.fine_pairs_every) < 1:
+        check_field_types(self)
+        if self.fine_pairs_every < 1:
             raise FiteError("bad pair interval", field="fine_pairs_every", expected=">= 1",
                             found=str(self.fine_pairs_every))
         for name in ("scan_points", "coarse_points", "body_points"):
@@ -856,6 +858,8 @@ def _height_search(obj: _Objective, pose: torch.Tensor, transl: torch.Tensor,
     A bent knee and a shorter leg explain a crouching scan about equally well to gradient
     descent, which settles on whichever it reaches first (usually the shorter: the fit
     starts from the scan's standing height, which a crouch lowers)."""
+    if not cfg.height_tries:  # the default: no restart, so nothing to score
+        return pose, transl, shape
     h = _height_index(obj.model.space)
     lo, hi = float(obj.model.lo[h]), float(obj.model.hi[h])
 

@@ -121,7 +121,7 @@ def test_data_terms_on_two_threads_equal_one(tmp_path, open_body):
 def test_pairs_are_searched_every_pairs_every_steps_and_scored_as_found(tmp_path, open_body):
     """``_optimise`` searches pairs on steps 0, k, 2k, ... and scores the last ones between;
     terms on pairs passed in equal those found on the spot at the same positions; a pair
-    interval below 1 is refused by name."""
+    interval below 1 or not an integer is refused by name."""
     model = _BodyModel(open_body)
     cfg = ScanFitConfig(**SMALL)
     obj = _Objective(model, scan_targets([load_scan(bare_scan(open_body, tmp_path / "b.ply")[0])],
@@ -142,8 +142,9 @@ def test_pairs_are_searched_every_pairs_every_steps_and_scored_as_found(tmp_path
         _optimise(obj, pose.clone(), transl.clone(), shape.clone(), 1.0, 7, (0.05, 0.05),
                   ALL_JOINTS, True, cfg, lambda: None, pairs_every=every)
         assert len(searches) == expected, every
-    with pytest.raises(FiteError, match="fine_pairs_every"):
-        ScanFitConfig(fine_pairs_every=0)
+    for bad in (0, "3", 2.5):  # below 1, or not an integer (a TOML "3")
+        with pytest.raises(FiteError, match="fine_pairs_every"):
+            ScanFitConfig(fine_pairs_every=bad)
 
 
 def test_a_small_fit_recovers_pose_and_shape(tmp_path, open_body):
