@@ -189,7 +189,7 @@ class ScanFitConfig:
             raise FiteError("bad pair interval", field="fine_pairs_every", expected=">= 1",
                             found=str(self.fine_pairs_every))
         for name in ("scan_points", "coarse_points", "body_points"):
-            if int(getattr(self, name)) < 100:
+            if getattr(self, name) < 100:
                 raise FiteError("too few points", field=name, expected=">= 100",
                                 found=str(getattr(self, name)))
         bad = [a for a in self.arms if a not in ARM_DROPS_DEG]
