@@ -13,7 +13,9 @@ training list, the first frame for K = 1) and, for each K:
    K = 1 avatars again at seeds 1..N-1 on that same template, so the spread of the feature
    fit alone is measured beside the difference between the two initialisations; with
    ``--stage-one-seeds N`` the pair again at seeds 1..N-1 of the whole path, each on its own
-   stage one trained at that seed, so the spread of stage one is measured too);
+   stage one trained at that seed, so the spread of stage one is measured too; with
+   ``--true-body`` the pair again on the subject's own body and pose under the same scan,
+   :func:`write_true_fit`, so the body fit's share of the error is measured);
 
 then scores every avatar on the subject's test frames, interpolation and extrapolation
 (ground-truth poses and translations, the avatar's own fitted body), against the LBS-posed
@@ -31,8 +33,11 @@ Usage::
 
     python tools/scan_avatar_eval.py --subject runs/prior/skirt --template
         runs/prior/skirt.template.npz --prior runs/prior_no_skirt --work runs/scan_eval
-        [--scans 1,3,10] [--seeds 1] [--stage-one-seeds 1] [--stage fit|avatars|reference|score|all]
-        [--write-results]
+        [--scans 1,3,10] [--seeds 1] [--stage-one-seeds 1] [--true-body]
+        [--fit-config FIT_TOML] [--stage fit|avatars|reference|score|all] [--write-results]
+
+``--fit-config`` is passed to ``fite scan fit --config`` (an older fitter's schedule, say; use
+its own ``--work`` folder).
 """
 
 from __future__ import annotations
@@ -56,7 +61,14 @@ sys.path.insert(0, str(REPO))
 
 from fite_core.data.occupancy import outer_faces  # noqa: E402
 from fite_core.data.splits import frame_kinds  # noqa: E402
-from fite_core.data.subject import open_subject  # noqa: E402
+from fite_core.data.subject import (  # noqa: E402
+    SubjectInfo,
+    open_subject,
+    read_frame,
+    read_subject_info,
+    write_frame,
+    write_subject_info,
+)
 from fite_core.fileio import load_npz, write_text_atomic  # noqa: E402
 from fite_core.geometry.mesh import drop_unused_vertices  # noqa: E402
 from fite_core.geometry.ply import write_ply  # noqa: E402
@@ -111,19 +123,43 @@ def timed(work: Path, key: str, cmd: list[str]) -> None:
     write_text_atomic(path, json.dumps(times, indent=1))
 
 
+def write_true_fit(subject: Path, fit: Path, out: Path) -> None:
+    """``out``: the fit folder ``fit`` with the subject's own body under the same scans: its
+    true shape in ``subject.toml`` and each frame's true pose and translation (the frame of
+    ``subject``'s training split of the same name). The scan points are the fit's."""
+    if out.exists():
+        return
+    tmp = out.with_name(out.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(fit, tmp)
+    true, info = read_subject_info(subject), read_subject_info(tmp)
+    write_subject_info(tmp, SubjectInfo(**{**dataclasses.asdict(info), "shape": true.shape,
+                                           "scale": true.scale,
+                                           "notes": f"{info.notes}; true body of {subject}"}))
+    for path in sorted((tmp / "train").glob("*.npz")):
+        own = read_frame(subject / "train" / path.name)
+        write_frame(path, dataclasses.replace(read_frame(path), pose=own.pose,
+                                              transl=own.transl))
+    tmp.rename(out)
+
+
 def stage_fit(args: argparse.Namespace) -> None:
+    config = ["--config", str(args.fit_config)] if args.fit_config else []
     for k in args.scans:
         scans = write_scans(args.subject, k, args.work / f"scans_{k}")
         out = args.work / f"fit_{k}"
         timed(args.work, f"fit_{k}", ["scan", "fit", *map(str, scans), "--unit", "m", "--up",
-                                      "y", "--out", str(out), "--json", "--quiet"])
+                                      "y", "--out", str(out), "--json", "--quiet", *config])
+    if args.true_body and 1 in args.scans:
+        write_true_fit(args.subject, args.work / "fit_1", args.work / "true_1")
 
 
 @dataclasses.dataclass(frozen=True)
 class AvatarRun:
     """One scan avatar of the evaluation: its folder ``name`` under the work folder, from
     ``scans`` scans, features from ``init``, fit at ``seed``; ``stage_one`` is the seed of its
-    stage one, whose template it shares with the run ``template_of`` (itself where empty)."""
+    stage one, whose template it shares with the run ``template_of`` (itself where empty);
+    ``body`` is ``fitted`` (the fit folder ``fit_K``) or ``true`` (``true_1``)."""
 
     name: str
     scans: int
@@ -131,13 +167,18 @@ class AvatarRun:
     seed: int
     stage_one: int = 0
     template_of: str = ""
+    body: str = "fitted"
+
+    @property
+    def fit(self) -> str:
+        return f"fit_{self.scans}" if self.body == "fitted" else f"true_{self.scans}"
 
 
 def avatar_runs(args: argparse.Namespace) -> list[AvatarRun]:
     """Every scan avatar: the prior one for every K; for K = 1 also the random ablation on
     the same template, both initialisations at the further ``--seeds`` on that template, and
     both again on the templates of the further ``--stage-one-seeds`` (each seed of the whole
-    path: stage one and the feature fit)."""
+    path: stage one and the feature fit); with ``--true-body`` both on the true body."""
     out = [AvatarRun(f"scans_{k}_prior", k, "prior", 0) for k in args.scans]
     if 1 in args.scans:
         first = "scans_1_prior"
@@ -149,6 +190,10 @@ def avatar_runs(args: argparse.Namespace) -> list[AvatarRun]:
             own = f"scans_1_prior_s{seed}"
             extra += [AvatarRun(own, 1, "prior", seed, seed),
                       AvatarRun(f"scans_1_random_s{seed}", 1, "random", seed, seed, own)]
+        if args.true_body:
+            own = "scans_1_true_prior"
+            extra += [AvatarRun(own, 1, "prior", 0, body="true"),
+                      AvatarRun("scans_1_true_random", 1, "random", 0, 0, own, body="true")]
         out[1:1] = extra
     return out
 
@@ -173,7 +218,7 @@ def stage_avatars(args: argparse.Namespace) -> None:
         out = args.work / r.name
         if r.template_of:
             share_template(args.work / r.template_of, out)
-        timed(args.work, r.name, ["scan", "avatar", str(args.work / f"fit_{r.scans}"),
+        timed(args.work, r.name, ["scan", "avatar", str(args.work / r.fit),
                                   "--prior", str(args.prior), "--out", str(out), "--init",
                                   r.init, "--profile", args.profile, "--seed", str(r.seed),
                                   "--json", "--quiet"])
@@ -248,9 +293,10 @@ def stage_score(args: argparse.Namespace) -> dict:
     for r in avatar_runs(args):
         stages = json.loads((args.work / r.name / "stages.json").read_text())
         result["runs"][r.name] = {"scans": r.scans, "init": r.init, "seed": r.seed,
-                                  "stage_one_seed": r.stage_one, "scores": score_run(
+                                  "stage_one_seed": r.stage_one, "body": r.body,
+                                  "scores": score_run(
                                       args.work / r.name, args.subject), "stages_s": stages,
-                                  "fit_s": times.get(f"fit_{r.scans}"),
+                                  "fit_s": times.get(r.fit) if r.body == "fitted" else None,
                                   "avatar_s": times.get(r.name)}
     if (args.work / "from_scratch" / "checkpoint.pt").exists():
         result["runs"]["from_scratch"] = {"scans": len(open_subject(args.subject).frame_paths(
@@ -283,12 +329,13 @@ KINDS = ("interpolation", "extrapolation")
 LABELS = {"prior": "scan avatar, features from the prior",
           "random": "scan avatar, random features",
           "trained": "from scratch on every training frame (upper reference)"}
+TRUE_BODY = "the subject's true body and poses under the scan"
 
 
 def table(result: dict) -> str:
     """The markdown table of the runs on the seed-0 stage one: one row per (scans, init),
-    feature-fit seeds pooled (the seconds are seed 0's); then, where there are further
-    stage-one seeds, :func:`stage_one_table`."""
+    feature-fit seeds pooled (the seconds are seed 0's), the true-body runs in rows of their
+    own; then, where there are further stage-one seeds, :func:`stage_one_table`."""
     head = ("| | scans | seeds | " + " | ".join(f"{k} d_cham x1e5 / S_cos" for k in KINDS)
             + " | seconds: fit + stage one + features |\n|---|---:|---:|" + "---:|" * len(KINDS)
             + "---:|\n")
@@ -301,18 +348,23 @@ def table(result: dict) -> str:
         cells = " | ".join(_pair(floor[k]["d_cham_x1e5"], floor[k]["s_cos"]) for k in KINDS)
         lines.append(f"| {n} points evenly on each test scan (the floor of a model of as many "
                      f"points) | | | {cells} | |")
-    groups: dict[tuple[int, str], list[dict]] = {}
+    true = [r for r in result["runs"].values() if r.get("body") == "true"]
+    if true:
+        lbs = " | ".join(_cell([true[0]["scores"]], k, "lbs") for k in KINDS)
+        lines.append(f"| LBS-posed template, {TRUE_BODY} | 1 | | {lbs} | |")
+    groups: dict[tuple[int, str, str], list[dict]] = {}
     for r in result["runs"].values():
         if not r.get("stage_one_seed"):
-            groups.setdefault((r["scans"], r["init"]), []).append(r)
-    for (scans, init), runs in groups.items():
+            groups.setdefault((r["scans"], r["init"], r.get("body", "fitted")), []).append(r)
+    for (scans, init, body), runs in groups.items():
         r = runs[0]
+        label = LABELS[init] + (f", {TRUE_BODY}" if body == "true" else "")
         cells = " | ".join(_cell([x["scores"] for x in runs], k) for k in KINDS)
         if "stages_s" in r:  # the random ablation's stage one is the prior run's, counted
             secs = f"{(r.get('fit_s') or 0) + sum(r['stages_s'].values()):.0f}"
         else:
             secs = f"stage two {r.get('avatar_s') or 0:.0f}"
-        lines.append(f"| {LABELS[init]} | {scans} | {len(runs)} | {cells} | {secs} |")
+        lines.append(f"| {label} | {scans} | {len(runs)} | {cells} | {secs} |")
     out = head + "\n".join(lines) + "\n"
     if any(r.get("stage_one_seed") for r in result["runs"].values()):
         out += "\n" + stage_one_table(result)
@@ -326,7 +378,7 @@ def stage_one_table(result: dict) -> str:
     by: dict[str, dict[int, dict]] = {}
     for r in result["runs"].values():
         if r["scans"] == 1 and r["init"] in ("prior", "random") and \
-                r["seed"] == r.get("stage_one_seed", 0):
+                r["seed"] == r.get("stage_one_seed", 0) and r.get("body", "fitted") == "fitted":
             by.setdefault(r["init"], {})[r.get("stage_one_seed", 0)] = r["scores"]
     seeds = sorted(by["prior"])
     head = ("| one scan, whole path | stage-one seeds | " + " | ".join(
@@ -373,6 +425,10 @@ def main() -> None:
     p.add_argument("--stage-one-seeds", type=int, default=1,
                    help="seeds of the whole one-scan path (stage one and the feature fit), "
                         "each pair on its own stage-one template")
+    p.add_argument("--true-body", action="store_true",
+                   help="also the one-scan pair on the subject's true body and poses")
+    p.add_argument("--fit-config", type=Path, default=None,
+                   help="a ScanFitConfig TOML for `fite scan fit --config`")
     p.add_argument("--profile", default="draft",
                    help="stage two of the avatars and the reference; stage one: cpu")
     p.add_argument("--stage", default="all",
