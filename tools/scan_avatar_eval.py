@@ -439,6 +439,8 @@ def main() -> None:
     for flag in ("seeds", "stage_one_seeds"):
         if getattr(args, flag) < 1:
             p.error(f"--{flag.replace('_', '-')} must be at least 1, got {getattr(args, flag)}")
+    if args.true_body and 1 not in args.scans:
+        p.error("--true-body makes the one-scan pair: --scans must include 1")
     args.work.mkdir(parents=True, exist_ok=True)
     if args.stage in ("fit", "all"):
         stage_fit(args)
