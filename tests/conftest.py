@@ -35,7 +35,8 @@ def tiny_avatar(tmp_path_factory) -> TinyAvatar:
     root = tmp_path_factory.mktemp("tiny_avatar")
     body = procedural_body(subdivisions=2)
     template_from_body(body, 400, seed=0).save(root / "tpl.npz")
-    subject = write_posed_subject(root / "toy", body, 4, 2, points=500, offset=0.01)
+    subject = write_posed_subject(root / "toy", body, 4, 2, points=500, offset=0.01,
+                                  save_body=True)
     cfg = profile_config("tiny")
     train_avatar([subject], [root / "tpl.npz"], root / "run", cfg, progress=False)
     return TinyAvatar(root, body, root / "tpl.npz", subject, cfg, root / "run")

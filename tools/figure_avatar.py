@@ -67,6 +67,7 @@ def main() -> None:
 
     from fite_core.avatar.model import Avatar
     from fite_core.data.subject import load_subject_frames
+    from fite_core.eval.avatar import frames_for_avatar, subject_pelvis
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--avatar", required=True,
@@ -85,8 +86,10 @@ def main() -> None:
     fig = plt.figure(figsize=(2.4 * cols, 4.8 * rows))
     for r, (run, label) in enumerate(zip(runs, labels, strict=True)):
         av = Avatar.load(run)
+        poses, transls = frames_for_avatar(av, data.poses, data.transl,
+                                           subject_pelvis(args.subject))
         for c, i in enumerate(frames):
-            pose, transl = data.poses[i:i + 1], data.transl[i:i + 1]
+            pose, transl = poses[i:i + 1], transls[i:i + 1]
             pts, nrm = av.pose(pose, transl)
             mv = av.pose_mesh(pose, transl)[0]
             centre = data.points[i].mean(0)

@@ -18,7 +18,9 @@ training list, the first frame for K = 1) and, for each K:
    :func:`write_true_fit`, so the body fit's share of the error is measured);
 
 then scores every avatar on the subject's test frames, interpolation and extrapolation
-(ground-truth poses and translations, the avatar's own fitted body), against the LBS-posed
+(ground-truth poses and translations retargeted to the avatar's own fitted body as ``fite
+animate`` drives it: its pelvis on the subject's pelvis path,
+:func:`fite_core.eval.avatar.frames_for_avatar`), against the LBS-posed
 template of the same run and against a stage-two model trained from scratch on all the
 subject's training frames with its own stage-one template (the upper reference,
 ``fite avatar train``), and beside the floor of a model of as many points (as many points
@@ -257,13 +259,16 @@ def score_run(run_dir: Path, subject: Path) -> dict:
     import torch
 
     from fite_core.avatar.model import Avatar
+    from fite_core.eval.avatar import frames_for_avatar, subject_pelvis
 
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     av = Avatar.load(run_dir)
+    pelvis = subject_pelvis(subject)
 
     def predict(f: Any) -> dict[str, tuple]:
-        pts, nrm = av.pose(f.pose[None], f.transl[None])
-        bp, bn = av.pose_template(f.pose[None], f.transl[None])
+        pose, transl = frames_for_avatar(av, f.pose[None], f.transl[None], pelvis)
+        pts, nrm = av.pose(pose, transl)
+        bp, bn = av.pose_template(pose, transl)
         return {"fite": (pts[0], nrm[0]), "lbs": (bp[0], bn[0])}
 
     return score_test_frames(subject, predict)
