@@ -11,7 +11,10 @@ measured in the same run (docs/design.md §11):
 - ``avatar``: ``fite_core.bench.avatar.bench_avatar`` (posmap gather vs rasterising, U-Nets and
   decoder per frame, decoder FLOP/s against the dense matmul rate);
 - ``animate``: end-to-end ``Avatar.pose`` per frame on a procedural motion, beside posing the
-  same points by LBS alone and the dense matmul rate (measured here).
+  same points by LBS alone and the dense matmul rate (measured here);
+- ``fit``: ``fite_core.bench.fitting.bench_fit`` (one whole body fit of a synthetic scan, its
+  seconds per stage and errors, beside the dense matmul and k-d tree query rates). Not in
+  the default set: it takes about two minutes.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -27,14 +31,17 @@ from fite_core.bench.avatar import bench_animate
 from fite_core.bench.reference import matmul_gflops
 from fite_core.cli.output import print_json
 
-SUITES: tuple[str, ...] = ("skinning", "template", "avatar", "animate")
+SUITES: tuple[str, ...] = ("skinning", "template", "avatar", "animate", "fit")
+#: what ``--only`` runs when not given
+DEFAULT_SUITES: tuple[str, ...] = ("skinning", "template", "avatar", "animate")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="the speed suite: skinning, stage one, stage two, "
                                      "animation (JSON lines with same-run references)")
-    p.add_argument("--only", default=",".join(SUITES),
-                   help=f"comma list of suites to run (default all: {','.join(SUITES)})")
+    p.add_argument("--only", default=",".join(DEFAULT_SUITES),
+                   help=f"comma list of suites to run, of {','.join(SUITES)} (default "
+                        f"{','.join(DEFAULT_SUITES)})")
     p.add_argument("--skinning-res", default="32,64",
                    help="diffused-field resolutions to solve (ascending)")
     p.add_argument("--skinning-queries", type=int, default=200_000)
@@ -44,6 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--avatar-points", default="10000", help="point counts, comma-separated")
     p.add_argument("--animate-points", type=int, default=10000)
     p.add_argument("--animate-frames", type=int, default=8)
+    p.add_argument("--fit-config", type=Path, default=None,
+                   help="the fit suite's schedule: a TOML of ScanFitConfig values, as "
+                        "`fite scan fit --config` takes (default the default)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = leave as is)")
     p.add_argument("--json", action="store_true", help="JSON lines only")
     p.set_defaults(func=_bench)
@@ -106,6 +116,17 @@ def _bench(args: argparse.Namespace) -> int:
                 _emit(args, {**row, "bench": "avatar"})
     if "animate" in only:
         _emit(args, bench_animate(args.animate_points, args.animate_frames))
+    if "fit" in only:
+        from fite_core.bench.fitting import bench_fit
+        from fite_core.fileio import config_from_dict, read_toml
+        from fite_core.fitting.fit import ScanFitConfig
+
+        cfg = None
+        if args.fit_config is not None:
+            data = read_toml(args.fit_config)
+            cfg = config_from_dict(ScanFitConfig, data.get("config", data), args.fit_config)
+        for row in bench_fit(cfg):
+            _emit(args, {"bench": "fit", **row})
     _emit(args, {"bench": "suite", "total_s": round(time.perf_counter() - t_all, 1),
                  "suites": only, "missing": missing})
     return 0

@@ -40,6 +40,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
 
 import numpy as np
 import torch
@@ -346,6 +347,12 @@ class _BodyModel:
         lo, hi = self.space.bounds.T
         self.lo = torch.as_tensor(lo, dtype=torch.float32)
         self.hi = torch.as_tensor(hi, dtype=torch.float32)
+        #: the worker threads of the pair searches (:meth:`_Objective.find_pairs`), open for a
+        #: whole fit (:func:`fit_scans`); None: each search starts its own
+        self.search_pool: ThreadPoolExecutor | None = None
+        #: the rest normals of the last shape and scale asked for (most steps hold the shape)
+        self._normals_of: tuple[torch.Tensor, float] | None = None
+        self._normals = torch.empty(0)
 
     def rest(self, shape: torch.Tensor, scale: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Rest vertices ``[V, 3]`` and joints ``[24, 3]`` of ``shape [S]``."""
@@ -355,6 +362,18 @@ class _BodyModel:
         joints = (self.j0 + self.reg @ delta) * scale
         return verts, joints
 
+    def rest_normals(self, verts: torch.Tensor, shape: torch.Tensor, scale: float
+                     ) -> torch.Tensor:
+        """Unit normals ``[V, 3]`` (no gradient) of the rest vertices ``verts [V, 3]`` of
+        ``shape`` and ``scale``; computed again only when those changed since the last call
+        (the alignment and the limb searches hold the shape for hundreds of steps)."""
+        key = self._normals_of
+        if key is None or key[1] != scale or not torch.equal(key[0], shape):
+            with torch.no_grad():
+                self._normals = vertex_normals_batched(verts.detach()[None], self.faces_t)[0]
+            self._normals_of = (shape.detach().clone(), scale)
+        return self._normals
+
     def posed(self, shape: torch.Tensor, scale: float, pose: torch.Tensor,
               transl: torch.Tensor, subset: torch.Tensor | None = None
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -362,8 +381,7 @@ class _BodyModel:
         carried along, no gradient) and joints ``[B, 24, 3]`` for ``pose [B, 72]``; ``n``
         vertices: those of ``subset``, default all."""
         verts, joints = self.rest(shape, scale)
-        with torch.no_grad():
-            normals = vertex_normals_batched(verts[None], self.faces_t)[0]
+        normals = self.rest_normals(verts, shape, scale)
         w = self.weights
         if subset is not None:
             verts, normals, w = verts[subset], normals[subset], w[subset]
@@ -510,6 +528,8 @@ class _Objective:
             return self._row_pairs(b, vs_np[b], vn_detached[b], threads if rows == 1 else 1)
 
         if rows > 1 and threads > 1:
+            if self.model.search_pool is not None:
+                return list(self.model.search_pool.map(pairs, range(rows)))
             with ThreadPoolExecutor(max_workers=min(threads, rows)) as pool:
                 return list(pool.map(pairs, range(rows)))
         return [pairs(b) for b in range(rows)]
@@ -910,6 +930,22 @@ def fit_scans(targets: Sequence[ScanTarget], body: BodyModel,
                         field="shapedirs")
     base = body.shaped(body.shape_space.default).scaled(1.0)
     model = _BodyModel(base)
+    threads = torch.get_num_threads()
+    # one set of worker threads for the whole fit: a thread started per search (thousands of
+    # them) waits for a free core each time, which beside other jobs made the fit 3x slower
+    with ThreadPoolExecutor(max_workers=threads) if threads > 1 else nullcontext() as pool:
+        model.search_pool = pool
+        try:
+            return _fit(model, base, targets, cfg, start, progress, t0)
+        finally:
+            model.search_pool = None
+
+
+def _fit(model: _BodyModel, base: BodyModel, targets: Sequence[ScanTarget],
+         cfg: ScanFitConfig, start: FitStart | None,
+         progress: Callable[[str, int, int], None] | None, t0: float) -> FitResult:
+    """:func:`fit_scans` once its arguments are checked (``base``: the body at its shape
+    space's default, which ``model`` poses; ``t0``: when the fit started)."""
     k = len(targets)
     if start is not None:
         _check_start(start, model, k)

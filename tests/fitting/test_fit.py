@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -88,7 +89,8 @@ def test_inside_term_charges_only_vertices_out_of_the_clothing(tmp_path, open_bo
 
 def test_data_terms_on_two_threads_equal_one(tmp_path, open_body):
     """Several rows (bodies posed differently against two scans) and one row: the pairs found
-    on two threads give the same terms and the same gradients, bit for bit, as on one."""
+    on two threads (each search starting its own, or the fit's pool) give the same terms and
+    the same gradients, bit for bit, as on one."""
     from fite_core.device import torch_threads
 
     model = _BodyModel(open_body)
@@ -102,7 +104,9 @@ def test_data_terms_on_two_threads_equal_one(tmp_path, open_body):
     for rows in (5, 1):
         obj.owner = [b % 2 for b in range(rows)]
         got = []
-        for threads in (1, 2):
+        # one thread; two, each search starting its own; two from the fit's own pool
+        for threads, pool in ((1, None), (2, None), (2, ThreadPoolExecutor(2))):
+            model.search_pool = pool
             verts = (base[:rows] + offsets[:rows]).requires_grad_(True)
             with torch_threads(1):
                 normals = vertex_normals_batched(verts, model.faces_t)
@@ -111,11 +115,38 @@ def test_data_terms_on_two_threads_equal_one(tmp_path, open_body):
             with torch_threads(1):  # torch's own sums differ in the last bit across threads
                 sum(t.sum() for t in terms.values()).backward()
             got.append(({k: t.detach() for k, t in terms.items()}, verts.grad))
-        (t1, g1), (t2, g2) = got
-        assert t1["scan_to_body"].shape == (rows,)
-        for k in t1:
-            assert torch.equal(t1[k], t2[k]), k
-        assert torch.equal(g1, g2) and g1.abs().sum() > 0
+            if pool is not None:
+                pool.shutdown()
+        model.search_pool = None
+        t1, g1 = got[0]
+        assert t1["scan_to_body"].shape == (rows,) and g1.abs().sum() > 0
+        for t2, g2 in got[1:]:
+            for k in t1:
+                assert torch.equal(t1[k], t2[k]), k
+            assert torch.equal(g1, g2)
+
+
+def test_a_fit_starts_its_search_threads_once(tmp_path, open_body, monkeypatch):
+    """On two threads, a whole fit's pair searches (hundreds of them) run on one pool opened
+    for the fit, not on threads started per search: beside other jobs each start waits for a
+    core, which made fits 3x slower."""
+    import fite_core.fitting.fit as fit_module
+    from fite_core.device import torch_threads
+
+    pools = []
+
+    class CountedPool(ThreadPoolExecutor):
+        def __init__(self, *args, **kwargs):
+            pools.append(1)
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(fit_module, "ThreadPoolExecutor", CountedPool)
+    cfg = ScanFitConfig(**dict(SMALL, align_rigid_steps=3, align_pose_steps=3, coarse_steps=4,
+                               fine_steps=3, limb_steps=2, height_tries=()))
+    scan = load_scan(bare_scan(open_body, tmp_path / "b.ply")[0])
+    with torch_threads(2):
+        fit_scans(scan_targets([scan], cfg), open_body, cfg)
+    assert len(pools) == 1
 
 
 def test_pairs_are_searched_every_pairs_every_steps_and_scored_as_found(tmp_path, open_body):
