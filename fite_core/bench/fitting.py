@@ -97,15 +97,14 @@ def bench_fit(cfg: ScanFitConfig | None = None, body: BodyModel | None = None
     t0 = time.perf_counter()
     targets = scan_targets([scan], cfg, ["bench"])
     targets_s = time.perf_counter() - t0
-    stages: dict[str, float] = {}
-    last = [time.perf_counter()]
+    stages: dict[str, float] = {}  # the seconds up to each step go to that step's stage
 
     def progress(stage: str, done: int, total: int) -> None:
         now = time.perf_counter()
         stages[stage] = stages.get(stage, 0.0) + now - last[0]
         last[0] = now
 
-    last[0] = time.perf_counter()
+    last = [time.perf_counter()]
     result = fit_scans(targets, body, cfg, progress=progress)
     err = fit_errors(result.body, result.poses[0], result.transls[0], true, pose, transl)
     fit = {"case": "fit", "scan": scan.path, "fit_s": result.fit_s,
