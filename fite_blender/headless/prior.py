@@ -40,7 +40,11 @@ class PriorRecipe:
 
     ``subjects``: ``outfit`` or ``outfit:shape`` (a ``--shape`` value of ``fite synth``), one
     per subject, named by the outfit. ``exclude``: outfits left out of the joint training
-    (their subjects are still made: leave-one-outfit-out evaluation).
+    (their subjects are still made: leave-one-outfit-out evaluation). ``template_mesh_res``:
+    the marching-cubes resolution of the subjects' template meshes (``fite template extract
+    --mesh-res``). A prior uses its templates' points and bodies; their meshes only render
+    its own subjects' posmaps, and at the ``cpu`` profile's 256 they take the prior over its
+    25 MB (37.9 MB, docs/results.md).
     """
 
     subjects: tuple[str, ...] = ("dress", "skirt:height=0.65,weight=0.35",
@@ -53,6 +57,7 @@ class PriorRecipe:
     seed: int = 0
     template_profile: str = "cpu"
     template_points: int = 20000
+    template_mesh_res: int = 128
     avatar_profile: str = "draft"
     steps: int = 1200
     precision: str = "auto"
@@ -102,7 +107,7 @@ def prior_steps(work: Path, recipe: PriorRecipe) -> tuple[list[Step], Path, list
               recipe.template_profile, "--out", str(t_run), "--quiet"]),
             (f"extract_{outfit}", template,
              ["template", "extract", str(t_run), "--out", str(template), "--points",
-              str(recipe.template_points)]),
+              str(recipe.template_points), "--mesh-res", str(recipe.template_mesh_res)]),
         ]
         if outfit not in recipe.exclude:
             kept.append(outfit)

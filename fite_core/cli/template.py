@@ -45,6 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--points", type=int, default=None, help="template points (default 50000)")
     e.add_argument("--cond", choices=("mean", "canonical", "zero"), default=None,
                    help="pose condition at extraction (default: the run's, 'mean')")
+    e.add_argument("--mesh-res", type=int, default=None,
+                   help="the template mesh's marching-cubes cells per axis (default: the "
+                        "run's extract.low_res; the points always come from extract.high_res)")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=_extract)
 
@@ -132,7 +135,8 @@ def _train(args: argparse.Namespace) -> int:
 def _extract(args: argparse.Namespace) -> int:
     from fite_core.template.extract import extract_run, template_info
 
-    tpl, stats = extract_run(args.run, args.out, n_points=args.points, cond_mode=args.cond)
+    tpl, stats = extract_run(args.run, args.out, n_points=args.points, cond_mode=args.cond,
+                             mesh_res=args.mesh_res)
     _out(args, {"out": str(args.out), **template_info(tpl), **stats})
     return 0
 

@@ -308,10 +308,11 @@ def template_info(tpl: ClothedTemplate) -> dict[str, Any]:
 
 
 def extract_run(run_dir: str | Path, out: str | Path, n_points: int | None = None,
-                field: WeightField | None = None, cond_mode: str | None = None
-                ) -> tuple[ClothedTemplate, dict]:
+                field: WeightField | None = None, cond_mode: str | None = None,
+                mesh_res: int | None = None) -> tuple[ClothedTemplate, dict]:
     """Extract ``RUN``'s template into ``out`` (a ``ClothedTemplate`` .npz + .toml) with the
-    run's ``extract`` settings; ``n_points`` and ``cond_mode`` override them."""
+    run's ``extract`` settings; ``n_points``, ``cond_mode`` and ``mesh_res`` (the template
+    mesh's resolution, ``low_res``; the points still come from ``high_res``) override them."""
     run = Path(run_dir)
     net, cfg, ckpt = load_trained_network(run)
     sub_file = run / SUBJECT_FILE
@@ -324,7 +325,8 @@ def extract_run(run_dir: str | Path, out: str | Path, n_points: int | None = Non
     poses = np.stack([subject.load_frame(p).pose for p in subject.frame_paths("train")]) \
         if subject.frame_paths("train") else None
     ecfg = dataclasses.replace(cfg.extract, n_points=int(n_points or cfg.extract.n_points),
-                               cond_mode=cond_mode or cfg.extract.cond_mode)
+                               cond_mode=cond_mode or cfg.extract.cond_mode,
+                               low_res=int(mesh_res or cfg.extract.low_res))
     tpl, stats = extract_template(net, field, body, ecfg, poses,
                                   meta={"run": str(run.resolve()), "step": int(ckpt["step"]),
                                         "profile": cfg.profile}, seed=cfg.seed)

@@ -21,6 +21,8 @@ def test_steps_make_every_subject_and_train_the_kept_ones_jointly(tmp_path):
     assert train[train.index("--subjects") + 1] == str(tmp_path / "dress")
     assert kept == ["dress"] and run == tmp_path / "prior_run_without_skirt"
     assert steps[-1][1] == run / "done"
+    extract = dict(zip(names, steps, strict=True))["extract_dress"][2]
+    assert extract[extract.index("--mesh-res") + 1] == "128"
     assert run_name(PriorRecipe()) == "prior_run"
 
 

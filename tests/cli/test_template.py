@@ -1,7 +1,10 @@
 """``fite template train`` with another skinning field, ``fite template info``."""
 
+import numpy as np
+
 from fite_core.cli import main as fite_main
 from fite_core.template.extract import extract_run
+from fite_core.template.package import ClothedTemplate
 from fite_core.template.train import load_run_config
 from tests.helpers import write_posed_subject
 
@@ -16,6 +19,12 @@ def test_field_switch_trains_and_extracts_with_the_runs_field(tmp_path, open_bod
     assert cfg.field == "nearest"
     tpl, _ = extract_run(run, tmp_path / "ns.npz", n_points=200)
     assert tpl.field_id.startswith("nearest")  # the run's field, nothing built
+    # a coarser template mesh (the run's low_res is 32): the same points, fewer vertices
+    assert fite_main(["template", "extract", str(run), "--out", str(tmp_path / "c.npz"),
+                      "--points", "200", "--mesh-res", "16", "--json"]) == 0
+    coarse = ClothedTemplate.load(tmp_path / "c.npz")
+    assert np.array_equal(coarse.points, tpl.points)
+    assert 0 < len(coarse.mesh_vertices) < len(tpl.mesh_vertices)
     assert not (run / "field.npz").exists()
     capsys.readouterr()
     assert fite_main(["template", "train", "--subject", str(subj), "--profile", "tiny",
