@@ -931,8 +931,8 @@ def fit_scans(targets: Sequence[ScanTarget], body: BodyModel,
     base = body.shaped(body.shape_space.default).scaled(1.0)
     model = _BodyModel(base)
     threads = torch.get_num_threads()
-    # one set of worker threads for the whole fit: a thread started per search (thousands of
-    # them) waits for a free core each time, which beside other jobs made the fit 3x slower
+    # one set of worker threads for the whole fit: threads started for each search (some 300
+    # of them) wait for a free core each time, which beside other jobs made the fit 3x slower
     with ThreadPoolExecutor(max_workers=threads) if threads > 1 else nullcontext() as pool:
         model.search_pool = pool
         try:
