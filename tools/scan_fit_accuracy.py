@@ -43,7 +43,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from fite_core.body.files import load_body  # noqa: E402
-from fite_core.body.lbs import pose_body  # noqa: E402
+from fite_core.body.lbs import pose_body, turned_about_up  # noqa: E402
 from fite_core.body.model import BodyModel  # noqa: E402
 from fite_core.data.garments import OUTFITS  # noqa: E402
 from fite_core.data.occupancy import outer_faces  # noqa: E402
@@ -52,11 +52,6 @@ from fite_core.eval.fitting import fit_errors  # noqa: E402
 from fite_core.fileio import load_npz, write_text_atomic  # noqa: E402
 from fite_core.geometry.mesh import drop_unused_vertices  # noqa: E402
 from fite_core.geometry.ply import write_ply  # noqa: E402
-from fite_core.geometry.rotations import (  # noqa: E402
-    axis_angle_to_matrix_np,
-    matrix_to_axis_angle_np,
-    rotation_y,
-)
 from fite_core.motion.builtin import procedural_motion  # noqa: E402
 
 SHAPES: dict[str, str] = {
@@ -88,11 +83,7 @@ def turned(body: BodyModel, pose: np.ndarray, transl: np.ndarray, yaw_deg: float
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The pose and translation of the body turned by ``yaw_deg`` about the up axis through
     the origin, and that rotation ``[3, 3]``."""
-    rot = rotation_y(yaw_deg)
-    pose = np.asarray(pose, np.float64).copy()
-    pose[:3] = matrix_to_axis_angle_np(rot @ axis_angle_to_matrix_np(pose[:3]))
-    j0 = body.joints[0].astype(np.float64)
-    return pose, rot @ (j0 + transl) - j0, rot
+    return turned_about_up(body, pose, transl, yaw_deg)
 
 
 def bare_scans(work: Path, shape_name: str, body: BodyModel) -> list[dict]:

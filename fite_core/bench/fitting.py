@@ -23,16 +23,11 @@ import numpy as np
 import torch
 
 from fite_core.bench.reference import matmul_gflops
-from fite_core.body.lbs import pose_body
+from fite_core.body.lbs import pose_body, turned_about_up
 from fite_core.body.model import BodyModel
 from fite_core.data.scans import Scan, mesh_vertex_normals
 from fite_core.eval.fitting import fit_errors
 from fite_core.fitting.fit import NEIGHBOURS, ScanFitConfig, fit_scans, scan_targets
-from fite_core.geometry.rotations import (
-    axis_angle_to_matrix_np,
-    matrix_to_axis_angle_np,
-    rotation_y,
-)
 from fite_core.motion.builtin import procedural_motion
 
 #: the bench's scan: a tall and thin body kicking, turned 35 degrees (one of the fitting
@@ -67,11 +62,7 @@ def bench_scan(body: BodyModel, shape: str = SHAPE, motion: str = MOTION,
     assert body.shape_space is not None
     true = body.shaped(body.shape_space.parse(shape))
     seq = procedural_motion(motion, FRAMES)
-    rot = rotation_y(yaw_deg)
-    pose = seq.poses[-1].astype(np.float64).copy()
-    pose[:3] = matrix_to_axis_angle_np(rot @ axis_angle_to_matrix_np(pose[:3]))
-    j0 = true.joints[0].astype(np.float64)
-    transl = rot @ (j0 + seq.transl[-1]) - j0
+    pose, transl, _ = turned_about_up(true, seq.poses[-1], seq.transl[-1], yaw_deg)
     verts = pose_body(true, pose[None], transl[None]).vertices[0].numpy().astype(np.float32)
     faces = true.faces.astype(np.int64)
     scan = Scan(path=f"<bench: {motion}, {shape}, yaw {yaw_deg:g}>", format="ply",

@@ -241,3 +241,20 @@ def canonical_to_posed_transforms(body: BodyModel, pose: torch.Tensor | np.ndarr
     if p.ndim == 1:
         p = p[None]
     return relative_transforms(p, canonical_pose(), torch.as_tensor(body.joints), body.parents)
+
+
+def turned_about_up(body: BodyModel, pose: np.ndarray, transl: np.ndarray, yaw_deg: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``pose [72]`` and ``transl [3]`` of ``body`` turned by ``yaw_deg`` about the up axis
+    through the origin, and that rotation ``[3, 3]``: the posed body turns as one piece."""
+    from fite_core.geometry.rotations import (
+        axis_angle_to_matrix_np,
+        matrix_to_axis_angle_np,
+        rotation_y,
+    )
+
+    rot = rotation_y(yaw_deg)
+    pose = np.asarray(pose, np.float64).copy()
+    pose[:3] = matrix_to_axis_angle_np(rot @ axis_angle_to_matrix_np(pose[:3]))
+    j0 = np.asarray(body.joints[0], np.float64)
+    return pose, rot @ (j0 + np.asarray(transl, np.float64)) - j0, rot
