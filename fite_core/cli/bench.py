@@ -118,13 +118,9 @@ def _bench(args: argparse.Namespace) -> int:
         _emit(args, bench_animate(args.animate_points, args.animate_frames))
     if "fit" in only:
         from fite_core.bench.fitting import bench_fit
-        from fite_core.fileio import config_from_dict, read_toml
-        from fite_core.fitting.fit import ScanFitConfig
+        from fite_core.fitting.fit import read_fit_config
 
-        cfg = None
-        if args.fit_config is not None:
-            data = read_toml(args.fit_config)
-            cfg = config_from_dict(ScanFitConfig, data.get("config", data), args.fit_config)
+        cfg = None if args.fit_config is None else read_fit_config(args.fit_config)
         for row in bench_fit(cfg):
             _emit(args, {"bench": "fit", **row})
     _emit(args, {"bench": "suite", "total_s": round(time.perf_counter() - t_all, 1),

@@ -75,23 +75,25 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from fite_core.cli.output import print_json
     from fite_core.data.scans import load_scan
     from fite_core.errors import FiteError
-    from fite_core.fileio import config_from_dict, read_toml
     from fite_core.fitting.export import (
         check_output_folder,
         fit_summary,
         read_start,
         write_fit,
     )
-    from fite_core.fitting.fit import ScanFitConfig, fit_scans, scan_targets, unique_names
+    from fite_core.fitting.fit import (
+        ScanFitConfig,
+        fit_scans,
+        read_fit_config,
+        scan_targets,
+        unique_names,
+    )
     from fite_core.progress import progress_counter
 
     t0 = time.perf_counter()
     check_output_folder(args.out)
     body = load_body(args.body)
-    cfg = ScanFitConfig()
-    if args.config is not None:
-        data = read_toml(args.config)
-        cfg = config_from_dict(ScanFitConfig, data.get("config", data), args.config)
+    cfg = ScanFitConfig() if args.config is None else read_fit_config(args.config)
     names = unique_names([str(p) for p in args.scans])
     start = None
     if args.init is not None:

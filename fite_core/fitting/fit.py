@@ -41,6 +41,7 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import nullcontext
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -203,6 +204,15 @@ class ScanFitConfig:
             raise FiteError("bad robust widths", field="sigma_*",
                             expected="0 < sigma_end <= sigma_fine <= sigma_limbs <= sigma_align",
                             found=str(widths))
+
+
+def read_fit_config(path: str | Path) -> ScanFitConfig:
+    """A :class:`ScanFitConfig` from a TOML of its values, or from a ``fit.toml`` (its
+    ``[config]`` table), as ``fite scan fit --config`` takes it."""
+    from fite_core.fileio import config_from_dict, read_toml
+
+    data = read_toml(path)
+    return config_from_dict(ScanFitConfig, data.get("config", data), path)
 
 
 @dataclasses.dataclass
@@ -1068,8 +1078,6 @@ def _check_start(start: FitStart, model: _BodyModel, k: int) -> None:
 
 def unique_names(paths: Sequence[str]) -> list[str]:
     """File stems, with ``_2``, ``_3``... added where two scans share one."""
-    from pathlib import Path
-
     out: list[str] = []
     for p in paths:
         stem = Path(p).stem or "scan"
