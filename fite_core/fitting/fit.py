@@ -127,6 +127,10 @@ class ScanFitConfig:
             between score the last pairs at the body's new positions (the body moves
             little there, and the pair searches are most of a step).
         limb_steps: Adam steps of each limb's search (:func:`_limb_search`).
+        limb_keep, limb_prune_step: after ``limb_prune_step`` of those steps, each row's
+            search goes on with its ``limb_keep`` best candidates only (and the one started
+            from the row's own pose); ``limb_keep = 0``, or a ``limb_prune_step`` not
+            below ``limb_steps``, keeps every candidate.
         height_tries: offsets of the height value tried after the fine stage
             (:func:`_height_search`; none by default: the longer fine stage does better in
             the same time); height_steps: Adam steps of each try.
@@ -160,6 +164,8 @@ class ScanFitConfig:
     align_pose_steps: int = 60
     coarse_steps: int = 150
     limb_steps: int = 20
+    limb_keep: int = 3
+    limb_prune_step: int = 6
     fine_steps: int = 450
     fine_pairs_every: int = 3
     height_tries: tuple[float, ...] = ()
@@ -190,6 +196,10 @@ class ScanFitConfig:
         if self.fine_pairs_every < 1:
             raise FiteError("bad pair interval", field="fine_pairs_every", expected=">= 1",
                             found=str(self.fine_pairs_every))
+        if self.limb_keep < 0 or self.limb_prune_step < 1:
+            raise FiteError("bad limb-search pruning", field="limb_keep/limb_prune_step",
+                            expected="limb_keep >= 0, limb_prune_step >= 1",
+                            found=f"{self.limb_keep}, {self.limb_prune_step}")
         for name in ("scan_points", "coarse_points", "body_points"):
             if getattr(self, name) < 100:
                 raise FiteError("too few points", field=name, expected=">= 100",
@@ -485,7 +495,7 @@ class _Objective:
         return total / SELF_DEPTH_M ** 2
 
     def data_terms(self, verts: torch.Tensor, normals: torch.Tensor, sigma: float,
-                   robust_inside: bool = False, pairs: list[_RowPairs] | None = None
+                   robust_inside: bool = False, pairs: list[_RowPairs | None] | None = None
                    ) -> dict[str, torch.Tensor]:
         """Scan-to-body, body-to-scan and inside terms ``[B]`` of the posed body vertices
         ``verts [B, n, 3]`` (those of ``subset``) with unit ``normals [B, n, 3]`` (element
@@ -501,10 +511,15 @@ class _Objective:
         (one row's searches on all of them), outside autograd. The terms are then computed
         one row after the other, so the numbers and their gradients are the same as on one
         thread. Given ``pairs`` (:meth:`find_pairs` on the same rows, perhaps a step
-        earlier), those are scored instead of searching again."""
+        earlier), those are scored instead of searching again. A row no longer searched
+        (:attr:`searched`) scores 0 on all three."""
         found = pairs if pairs is not None else self.find_pairs(verts, normals)
         s2b, b2s, ins = [], [], []
         for b, pr in enumerate(found):
+            if pr is None:
+                for out in (s2b, b2s, ins):
+                    out.append(verts.new_zeros(()))
+                continue
             k = self.owner[b]
             vs, vn = verts[b], normals[b]
             p, pn = self.points[k], self.normals[k]
@@ -527,22 +542,32 @@ class _Objective:
         return {"scan_to_body": torch.stack(s2b), "body_to_scan": torch.stack(b2s),
                 "inside": torch.stack(ins)}
 
-    def find_pairs(self, verts: torch.Tensor, normals: torch.Tensor) -> list[_RowPairs]:
+    def find_pairs(self, verts: torch.Tensor, normals: torch.Tensor
+                   ) -> list[_RowPairs | None]:
         """The pairs of every row of ``verts [B, n, 3]`` (normals ``[B, n, 3]``), rows side
-        by side on torch's threads (see :meth:`data_terms`)."""
+        by side on torch's threads (see :meth:`data_terms`); None for a row no longer
+        searched (:attr:`searched`)."""
         vs_np = verts.detach().numpy()
         vn_detached = normals.detach()
-        rows, threads = verts.shape[0], torch.get_num_threads()
+        todo = list(range(verts.shape[0])) if self.searched is None else \
+            torch.nonzero(self.searched).flatten().tolist()
+        rows, threads = len(todo), torch.get_num_threads()
 
         def pairs(b: int) -> _RowPairs:
             return self._row_pairs(b, vs_np[b], vn_detached[b], threads if rows == 1 else 1)
 
         if rows > 1 and threads > 1:
             if self.model.search_pool is not None:
-                return list(self.model.search_pool.map(pairs, range(rows)))
-            with ThreadPoolExecutor(max_workers=min(threads, rows)) as pool:
-                return list(pool.map(pairs, range(rows)))
-        return [pairs(b) for b in range(rows)]
+                found = list(self.model.search_pool.map(pairs, todo))
+            else:
+                with ThreadPoolExecutor(max_workers=min(threads, rows)) as pool:
+                    found = list(pool.map(pairs, todo))
+        else:
+            found = [pairs(b) for b in todo]
+        out: list[_RowPairs | None] = [None] * verts.shape[0]
+        for b, pr in zip(todo, found, strict=True):
+            out[b] = pr
+        return out
 
     def _row_pairs(self, b: int, vs: np.ndarray, vn: torch.Tensor, workers: int = 1
                    ) -> _RowPairs:
@@ -578,8 +603,8 @@ class _Objective:
 
     def evaluate_on(self, pose: torch.Tensor, transl: torch.Tensor, shape: torch.Tensor,
                     scale: float, sigma: float, robust_inside: bool = False,
-                    pairs: list[_RowPairs] | None = None
-                    ) -> tuple[dict[str, torch.Tensor], list[_RowPairs]]:
+                    pairs: list[_RowPairs | None] | None = None
+                    ) -> tuple[dict[str, torch.Tensor], list[_RowPairs | None]]:
         """:meth:`evaluate`, scored on ``pairs`` when given (else found anew); also returns
         the pairs used."""
         verts, normals, joints = self.model.posed(shape, scale, pose, transl, self.subset)
@@ -597,6 +622,9 @@ class _Objective:
             + c.w_self * terms["self"])
 
     owner: list[int]
+    #: ``[B]`` bool, the rows still searched (:func:`_limb_search` drops its worst
+    #: candidates part way); None: all of them
+    searched: torch.Tensor | None = None
 
 
 def _capsule_radii(verts: np.ndarray, joints: np.ndarray, dominant: np.ndarray
@@ -835,11 +863,13 @@ def _limb_search(model: _BodyModel, targets: Sequence[ScanTarget], cfg: ScanFitC
     alone for ``limb_steps`` at width ``sigmas[0]`` (wide enough to reach a limb 20 cm off)
     with the rest of the body held (a leg's search moves the translation too: a bent knee
     lowers the pelvis); the best by the whole objective at width ``sigmas[1]`` (the current
-    pose included, so nothing gets worse) is kept. Returns the new ``pose [K, 72]``,
-    ``transl [K, 3]`` and their scores ``[K]``. Gradient descent moves a limb only where
-    the scan is near it; this finds a kicked leg or a raised arm the alignment's candidates
-    did not have. Row ``b`` of
-    ``pose`` is of scan ``owner[b]`` (default: row ``b`` of scan ``b``)."""
+    pose included, so nothing gets worse) is kept. After ``limb_prune_step`` steps only the
+    ``limb_keep`` best candidates of each row, by the same score, and the one from its
+    current pose go on (the searches' pairs are most of a fit's time). Returns the new
+    ``pose [K, 72]``, ``transl [K, 3]`` and their scores ``[K]``. Gradient descent moves a
+    limb only where the scan is near it; this finds a kicked leg or a raised arm the
+    alignment's candidates did not have. Row ``b`` of ``pose`` is of scan ``owner[b]``
+    (default: row ``b`` of scan ``b``)."""
     k = pose.shape[0]
     owner = list(range(k)) if owner is None else list(owner)
     tries = torch.cat([_limb_variants(limb, pose[i]) for i in range(k)])  # [k * n, 72]
@@ -850,11 +880,32 @@ def _limb_search(model: _BodyModel, targets: Sequence[ScanTarget], cfg: ScanFitC
     obj = _Objective(model, targets, cfg, cfg.coarse_points, subset)
     obj.owner = [owner[i] for i in range(k) for _ in range(n)]
     legs = limb.endswith("leg")
+
+    def ranking() -> torch.Tensor:
+        """``[k, n]``: every candidate's score (inf for those no longer searched)."""
+        with torch.no_grad():
+            terms = obj.evaluate(tries, tr, shape, scale, sigmas[1], robust_inside=True)
+            score = obj.total(terms) - cfg.w_shape * terms["shape"]
+            if obj.searched is not None:
+                score = torch.where(obj.searched, score, torch.inf)
+        return score.reshape(k, n)
+
+    done = [0]
+
+    def tick_and_prune() -> None:
+        # rows are independent (Adam is elementwise and the shape is held), so a candidate
+        # kept follows exactly the path it would have followed with all the others
+        done[0] += 1
+        if done[0] == cfg.limb_prune_step < cfg.limb_steps and 0 < cfg.limb_keep < n - 1:
+            keep = torch.zeros(k, n, dtype=torch.bool)
+            keep[:, 0] = True  # the row's own pose
+            keep.scatter_(1, ranking().argsort(1)[:, :cfg.limb_keep], True)
+            obj.searched = keep.reshape(-1)
+        tick()
+
     _optimise(obj, tries, tr, shape, scale, cfg.limb_steps, (sigmas[0], sigmas[0]),
-              LIMBS[limb], False, cfg, tick, fit_transl=legs)
-    with torch.no_grad():
-        terms = obj.evaluate(tries, tr, shape, scale, sigmas[1], robust_inside=True)
-    score = (obj.total(terms) - cfg.w_shape * terms["shape"]).reshape(k, n)
+              LIMBS[limb], False, cfg, tick_and_prune, fit_transl=legs)
+    score = ranking()
     rows = torch.arange(k) * n + score.argmin(1)
     return tries[rows].clone(), tr[rows].clone(), score.min(1).values
 

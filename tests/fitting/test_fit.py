@@ -17,6 +17,7 @@ from fite_core.fitting.fit import (
     ALL_JOINTS,
     ScanFitConfig,
     _BodyModel,
+    _limb_search,
     _Objective,
     _optimise,
     fit_scans,
@@ -176,6 +177,49 @@ def test_pairs_are_searched_every_pairs_every_steps_and_scored_as_found(tmp_path
     for bad in (0, "3", 2.5):  # below 1, or not an integer (a TOML "3")
         with pytest.raises(FiteError, match="fine_pairs_every"):
             ScanFitConfig(fine_pairs_every=bad)
+
+
+def test_a_limb_search_drops_its_worst_candidates_and_keeps_the_others_paths(
+        tmp_path, open_body, monkeypatch):
+    """A leg search from a straightened leg (the scan's is bent): with ``limb_keep = 2`` the
+    rows searched after ``limb_prune_step`` are the two best candidates and the current
+    pose's (counted as pair searches), and the pose found is bit for bit the one of the
+    search that keeps every candidate (the winner is among those kept, and a kept candidate
+    follows the same path). Bad pruning values are refused by name."""
+    from fite_core.device import torch_threads
+
+    path, true, pose, transl = bare_scan(open_body, tmp_path / "b.ply")
+    base = open_body.shaped(open_body.shape_space.default)
+    model = _BodyModel(base)
+    shape = torch.as_tensor(true.shape_values, dtype=torch.float32)
+    start = torch.as_tensor(pose, dtype=torch.float32)[None].clone()
+    start[0, 3:6] = 0.0   # the left hip
+    start[0, 12:15] = 0.0  # the left knee
+    searched = []
+    row_pairs = _Objective._row_pairs
+    monkeypatch.setattr(_Objective, "_row_pairs",
+                        lambda self, *a, **k: searched.append(1) or row_pairs(self, *a, **k))
+    found, counts = [], []
+    for keep in (0, 2):
+        cfg = ScanFitConfig(**dict(SMALL, limb_steps=8, limb_keep=keep, limb_prune_step=3))
+        targets = scan_targets([load_scan(path)], cfg)
+        searched.clear()
+        with torch_threads(1):
+            p, t, score = _limb_search(model, targets, cfg, "L_leg", start.clone(),
+                                       torch.as_tensor(transl, dtype=torch.float32)[None],
+                                       shape, 1.0, (0.1, 0.05), lambda: None)
+        found.append((p, t, score))
+        counts.append(len(searched))
+    n = 9  # the current pose and 8 variants
+    # all n for 3 steps and the ranking, then 5 steps and the final ranking of the two best
+    # and the current pose (two rows where that is one of the two)
+    assert counts[0] == 9 * n and counts[1] - 4 * n in (6 * 2, 6 * 3)
+    for a, b in zip(found[0], found[1], strict=True):
+        assert torch.equal(a, b)
+    assert float(found[0][0][0, 3:15].abs().sum()) > 0.3  # the straightened leg moved
+    for bad in (dict(limb_keep=-1), dict(limb_prune_step=0)):
+        with pytest.raises(FiteError, match="limb_keep/limb_prune_step"):
+            ScanFitConfig(**bad)
 
 
 def test_a_small_fit_recovers_pose_and_shape(tmp_path, open_body):
