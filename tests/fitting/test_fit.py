@@ -185,7 +185,8 @@ def test_a_limb_search_drops_its_worst_candidates_and_keeps_the_others_paths(
     rows searched after ``limb_prune_step`` are the two best candidates and the current
     pose's (counted as pair searches), and the pose found is bit for bit the one of the
     search that keeps every candidate (the winner is among those kept, and a kept candidate
-    follows the same path). Bad pruning values are refused by name."""
+    follows the same path); on two threads, from a fit's pool, the same rows are searched.
+    Bad pruning values are refused by name."""
     from fite_core.device import torch_threads
 
     path, true, pose, transl = bare_scan(open_body, tmp_path / "b.ply")
@@ -200,22 +201,29 @@ def test_a_limb_search_drops_its_worst_candidates_and_keeps_the_others_paths(
     monkeypatch.setattr(_Objective, "_row_pairs",
                         lambda self, *a, **k: searched.append(1) or row_pairs(self, *a, **k))
     found, counts = [], []
-    for keep in (0, 2):
+    # every candidate, one thread; pruned, one thread; pruned, two threads from a fit's pool
+    for keep, threads in ((0, 1), (2, 1), (2, 2)):
         cfg = ScanFitConfig(**dict(SMALL, limb_steps=8, limb_keep=keep, limb_prune_step=3))
         targets = scan_targets([load_scan(path)], cfg)
         searched.clear()
-        with torch_threads(1):
+        model.search_pool = ThreadPoolExecutor(2) if threads > 1 else None
+        with torch_threads(threads):
             p, t, score = _limb_search(model, targets, cfg, "L_leg", start.clone(),
                                        torch.as_tensor(transl, dtype=torch.float32)[None],
                                        shape, 1.0, (0.1, 0.05), lambda: None)
+        if model.search_pool is not None:
+            model.search_pool.shutdown()
         found.append((p, t, score))
         counts.append(len(searched))
+    model.search_pool = None
     n = 9  # the current pose and 8 variants
     # all n for 3 steps and the ranking, then 5 steps and the final ranking of the two best
     # and the current pose (two rows where that is one of the two)
     assert counts[0] == 9 * n and counts[1] - 4 * n in (6 * 2, 6 * 3)
-    for a, b in zip(found[0], found[1], strict=True):
+    assert counts[2] == counts[1]
+    for a, b, c in zip(*found, strict=True):
         assert torch.equal(a, b)
+        torch.testing.assert_close(c, b, rtol=0, atol=1e-4)  # torch's sums on two threads
     assert float(found[0][0][0, 3:15].abs().sum()) > 0.3  # the straightened leg moved
     for bad in (dict(limb_keep=-1), dict(limb_prune_step=0)):
         with pytest.raises(FiteError, match="limb_keep/limb_prune_step"):
