@@ -79,18 +79,11 @@ def fite(*args: str, threads: int | None = None) -> str:
     return res.stdout
 
 
-def turned(body: BodyModel, pose: np.ndarray, transl: np.ndarray, yaw_deg: float
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The pose and translation of the body turned by ``yaw_deg`` about the up axis through
-    the origin, and that rotation ``[3, 3]``."""
-    return turned_about_up(body, pose, transl, yaw_deg)
-
-
 def bare_scans(work: Path, shape_name: str, body: BodyModel) -> list[dict]:
     rows = []
     for motion in POSES:
         seq = procedural_motion(motion, FRAMES)
-        pose, transl, _ = turned(body, seq.poses[-1], seq.transl[-1], YAW_DEG[motion])
+        pose, transl, _ = turned_about_up(body, seq.poses[-1], seq.transl[-1], YAW_DEG[motion])
         v = pose_body(body, pose[None], transl[None]).vertices[0].numpy()
         path = work / "scans" / f"bare_{shape_name}_{motion}.ply"
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -119,7 +112,7 @@ def clothed_scans(work: Path, shape_name: str, shape: str, outfit: str,
         v, f = frame["scan_v"].astype(np.float64), frame["scan_f"].astype(np.int64)
         keep = outer_faces(v, f)
         v, f = drop_unused_vertices(v, f[keep])
-        pose, transl, rot = turned(body, frame["pose"], frame["transl"], YAW_DEG[motion])
+        pose, transl, rot = turned_about_up(body, frame["pose"], frame["transl"], YAW_DEG[motion])
         v = v @ rot.T
         path = work / "scans" / f"{outfit}_{shape_name}_{motion}.obj"
         path.parent.mkdir(parents=True, exist_ok=True)
