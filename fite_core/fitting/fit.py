@@ -891,12 +891,12 @@ def _limb_search(model: _BodyModel, targets: Sequence[ScanTarget], cfg: ScanFitC
         return score.reshape(k, n)
 
     done = [0]
+    prune = cfg.limb_prune_step < cfg.limb_steps and 0 < cfg.limb_keep < n - 1
 
     def tick_and_prune() -> None:
         # rows are independent (Adam is elementwise and the shape is held), so a candidate
         # kept follows exactly the path it would have followed with all the others
         done[0] += 1
-        prune = cfg.limb_prune_step < cfg.limb_steps and 0 < cfg.limb_keep < n - 1
         if prune and done[0] == cfg.limb_prune_step:
             keep = torch.zeros(k, n, dtype=torch.bool)
             keep[:, 0] = True  # the row's own pose
